@@ -95,6 +95,16 @@ class ProcessSpec:
     alive: str | None  # liveliness token name to wait for (None: wait for the router port)
 
     def resolved(self, t0_ns: int) -> list[str]:
+        """The command line with ``t0`` filled in; before ``t0`` is fixed (``0``) an option whose
+        value is only the placeholder is left out (the relay then takes ``t0`` from ``run/start``)."""
+        if not t0_ns:
+            argv: list[str] = []
+            for a in self.argv:
+                if a == T0 and argv and argv[-1].startswith("--"):
+                    argv.pop()
+                else:
+                    argv.append(a)
+            return argv
         return [a.replace(T0, str(t0_ns)) for a in self.argv]
 
 
@@ -171,7 +181,8 @@ def plan(scen: Scenario, *, scenario_arg: str, overrides: list[str], out_dir: Pa
         ProcessSpec("recorder", ["hil", "record", "-o", str(recording), *scen_args, "--can-master", can["master"],
                                  "--can-slave", can["slave"], "--meta", f"duration_s={duration!r}", *z, *v],
                     "recorder"),
-        ProcessSpec("relay", ["hil", "relay", *scen_args, *z, *v], "relay"),
+        # first started before t0 is fixed (it takes t0 from run/start); a restart gets --t0-ns
+        ProcessSpec("relay", ["hil", "relay", *scen_args, "--t0-ns", T0, *z, *v], "relay"),
         ProcessSpec("device-master", ["hil", "device", "--role", "master", "--can", can["master"], *scen_args,
                                       "--t0-ns", T0, *z, *v], "device-master"),
         ProcessSpec("device-slave", ["hil", "device", "--role", "slave", "--can", can["slave"], *scen_args,

@@ -44,7 +44,7 @@ from typing import Any
 
 import msgspec
 
-from hil.messages import LoopTiming, MasterSample, ReceiverStats, RelayEvent, SlaveSample, encode
+from hil.messages import LoopTiming, MasterSample, ReceiverStats, RelayEvent, RunStart, SlaveSample, encode
 from hil.messages import decoder as message_decoder
 
 log = logging.getLogger(__name__)
@@ -256,6 +256,19 @@ class Relay:
         self.publish_failures = 0
         self.discarded = 0
         self.timer_slack = False
+        self.t0_ns: int | None = None  # the profiles' time zero, once set by set_t0
+
+    def set_t0(self, t0_ns: int) -> None:
+        """Put both profiles' schedules and traces on the run's clock: time zero at ``t0_ns``.
+
+        Without it a sampler counts from its first packet, which in ``hil run`` arrives seconds
+        before the scenario start (the nodes talk while the devices settle).
+        """
+        for d in self.dirs:
+            with d.lock:
+                if d.sampler.t0_ns != t0_ns and hasattr(d.sampler, "set_t0"):
+                    d.sampler.set_t0(t0_ns)
+        self.t0_ns = int(t0_ns)
 
     # -- ingress (Zenoh's thread) ----------------------------------------------------------
 
@@ -609,12 +622,14 @@ def run_relay(
     realtime_note: str = "none",
     corrupt_seed: int = 0,
     on_ready: Callable[[], None] | None = None,
+    t0_ns: int | None = None,
 ) -> dict[str, Any]:
     """Run a relay on ``node`` (a :class:`~hil.transport.ZenohNode`) until ``stop`` is set.
 
     Declares the rx publishers, the event and timing publishers, the tx subscribers and the
     liveliness token ``relay``; publishes timing every ``stats_interval`` s; returns the
-    summary.
+    summary. The profiles' time zero is ``t0_ns`` when given, else the ``t0_ns`` of the first
+    ``run/start`` the launcher or conductor publishes, else the first packet's arrival.
     """
     pubs = {name: node.publisher(f"link/{name}/rx", control=True) for name in DIRECTIONS}
     pub_m2s, pub_s2m = pubs["m2s"].put, pubs["s2m"].put
@@ -634,6 +649,25 @@ def run_relay(
         corrupt_seed=corrupt_seed,
         realtime_note=realtime_note,
     )
+    if t0_ns is not None:
+        relay.set_t0(t0_ns)
+    else:
+        decode_start = message_decoder(RunStart).decode
+
+        def on_start(_suffix: str, payload: bytes, _recv_ns: int) -> None:
+            try:
+                start = decode_start(payload)
+            except Exception:
+                log.warning("ignored a malformed run/start (%d bytes)", len(payload))
+                return
+            if relay.t0_ns is None:
+                relay.set_t0(start.t0_ns)
+                log.info("profile time zero: the run's start t0 = %d ns (run/start)", start.t0_ns)
+            elif start.t0_ns != relay.t0_ns:
+                log.warning("ignored a run/start with another t0 (%d ns, keeping %d ns)", start.t0_ns,
+                            relay.t0_ns)
+
+        node.subscribe("run/start", on_start)
     relay.start()
     for d in relay.dirs:
         node.subscribe(
@@ -665,4 +699,5 @@ def run_relay(
     summary = relay.summary()
     summary["discarded_at_exit"] = relay.discarded
     summary["timer_slack"] = relay.timer_slack
+    summary["t0_ns"] = relay.t0_ns
     return summary

@@ -160,6 +160,10 @@ def test_outage_profile(tmp_path):
     master = [o for o in report["master"] if o.gap_s > 1.5]
     assert len(slave) == 1 and len(master) == 1
     assert 1.9 < slave[0].gap_s < 2.2 and 1.9 < master[0].gap_s < 2.2
+    # on the scenario's clock, as in the profile: the last sample before the outage is sent just
+    # before 5 s and lands 20 ms later (the relay counts the schedule from the run's t0)
+    for o in (slave[0], master[0]):
+        assert 5.0 < o.last_arrival < 5.02 + SLACK, o
     assert_slave_fail_safe(slave[0])
     assert_master_fades(master[0])
     assert counts["link/m2s/rx"]["missing"] >= 900  # 2 s at 500 Hz, shown as a sequence gap

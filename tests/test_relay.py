@@ -468,3 +468,86 @@ def test_relay_bad_arguments_exit_2(args):
     res = run_hil(["relay", *args, "--connect", "tcp/127.0.0.1:9"])
     assert res.returncode == 2, res
     assert res.stderr.startswith("error:") and "Traceback" not in res.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# Profile time zero: the run's start, not the first packet
+# ---------------------------------------------------------------------------------------------
+
+STEP_PROFILE = "name: step\ndelay: {mean: 5ms}\nschedule:\n  - {at: 1s, delay: {mean: 40ms}}\nseed: 3\n"
+
+
+def test_sampler_set_t0_moves_the_schedule():
+    s = NetemSampler(profile_from_mapping(msgspec.yaml.decode(STEP_PROFILE)))
+    ms = 1_000_000
+    assert s.send(0).deliveries[0][1] == 5 * ms  # first packet: time zero here
+    assert s.send(1_500 * ms).deliveries[0][1] == 40 * ms
+    s.set_t0(1_000 * ms)  # the run starts 1 s after the first packet
+    assert s.t0_ns == 1_000 * ms
+    assert s.send(1_600 * ms).deliveries[0][1] == 5 * ms  # 0.6 s into the run
+    assert s.send(2_000 * ms).deliveries[0][1] == 40 * ms  # 1.0 s into the run
+    assert s.mean_delay_ns(1_999 * ms) == 5 * ms
+
+
+def _run_start(t0_ns: int) -> bytes:
+    from hil.messages import RunStart
+
+    return encode(RunStart(t0_ns=t0_ns, duration_s=3.0, scenario="test"))
+
+
+@pytest.mark.parametrize("how", ["run/start", "--t0-ns"])
+def test_relay_schedule_counts_from_the_run_start(router, tmp_path, how):
+    """Packets flow for 2.5 s before the run starts (as in ``hil run``, where the nodes talk
+    while the devices settle); the profile's step at 1 s must come 1 s after the *run's* t0,
+    not 1 s after the first packet."""
+    fwd = tmp_path / "step.yaml"
+    fwd.write_text(STEP_PROFILE)
+    rig = f"test/relay/{uuid.uuid4().hex[:8]}"
+    s = 1_000_000_000
+    args = ["relay", "--forward", str(fwd), "--backward", "zero", "--connect", router, "--rig", rig]
+    t0 = time.time_ns() + 12 * s  # --t0-ns: given before the relay starts, with time to come up
+    if how == "--t0-ns":
+        args += ["--t0-ns", str(t0)]
+    events: list[RelayEvent] = []
+    lock = threading.Lock()
+    opts = ZenohOptions(mode="client", connect=[router], rig=rig)
+    with hil_process(args, "hil relay: ready"), ZenohNode(opts, "test-rx") as rx, \
+            ZenohNode(opts, "test-tx") as node:
+
+        def on_event(_s: str, payload: bytes, _t: int) -> None:
+            with lock:
+                events.append(decode(RelayEvent, payload))
+
+        rx.subscribe("relay/events", on_event)
+        start_pub = node.publisher("run/start", control=False)
+        tx = node.publisher("link/m2s/tx").put
+        deadline = time.monotonic() + 10
+        while "relay" not in node.alive_nodes(timeout=1.0):
+            assert time.monotonic() < deadline, "the relay's liveliness token never appeared"
+        if how == "run/start":
+            t0 = time.time_ns() + 5 * s // 2
+        else:
+            wait = (t0 - 5 * s // 2 - time.time_ns()) / 1e9
+            assert wait > 0, "the relay took too long to start for this test's t0"
+            time.sleep(wait)
+        first = time.time_ns()
+        seq, started = 0, False
+        while time.time_ns() < t0 + 2 * s:
+            now = time.time_ns()
+            if how == "run/start" and not started and now > t0 - 3 * s // 2:
+                start_pub.put(_run_start(t0))  # hil run publishes it once everybody is live
+                started = True
+            tx(master(seq, now))
+            seq += 1
+            time.sleep(0.005)
+        time.sleep(0.2)
+    with lock:
+        ev = [e for e in events if e.direction == "m2s" and not e.dropped]
+    # on the run's clock: 5 ms until t0 + 1 s, 40 ms after (run/start: once it has arrived)
+    since = t0 - 13 * s // 10 if how == "run/start" else first
+    early = [e for e in ev if since <= e.t_in_ns < t0 + 950_000_000]
+    late = [e for e in ev if e.t_in_ns > t0 + 1_050_000_000]
+    assert len(early) > 200 and len(late) > 100, (len(early), len(late))
+    assert {e.delay_ns for e in early} == {5_000_000}, "the step came before the run's 1 s"
+    assert {e.delay_ns for e in late} == {40_000_000}
+    assert min(e.t_in_ns for e in ev) < t0 - 2 * s  # packets flowed long before t0

@@ -47,6 +47,15 @@ def build() -> argparse.ArgumentParser:
         help="with --forward/--backward: seeds forward N, backward N+1; with --scenario: "
         "the scenario seed (as hil sim --seed)",
     )
+    g.add_argument(
+        "--t0-ns",
+        type=int,
+        default=None,
+        metavar="NS",
+        help="time zero of the profiles' schedules and traces, wall clock in ns (as hil device "
+        "--t0-ns); default: the t0 of the first run/start published (hil run, the compose "
+        "conductor), else the first packet's arrival",
+    )
     t = p.add_argument_group("timing and output")
     t.add_argument(
         "--spin-us",
@@ -149,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
             realtime_note=note,
             corrupt_seed=forward.seed,
             on_ready=ready,
+            t0_ns=args.t0_ns,
         )
     text = format_summary(summary)
     log.info("summary:\n%s", text)

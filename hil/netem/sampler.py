@@ -12,8 +12,8 @@ Deliberate differences from the kernel (see ``docs/profiles.md``):
 * delays are clamped at zero (netem sends a packet with a negative delay at once, the same);
 * time is continuous (integer ns) rather than the kernel clock's.
 
-Time in schedules and traces is relative to ``t0_ns`` (the constructor's argument) or, when it
-is ``None``, to the first packet's ``t_in_ns``.
+Time in schedules and traces is relative to ``t0_ns`` (the constructor's argument, or
+:meth:`NetemSampler.set_t0`) or, when it is ``None``, to the first packet's ``t_in_ns``.
 """
 
 from __future__ import annotations
@@ -253,6 +253,15 @@ class NetemSampler:
     def t0_ns(self) -> int | None:
         """Time zero of the schedule/trace (``None`` until the first packet if not given)."""
         return self._t0
+
+    def set_t0(self, t0_ns: int) -> None:
+        """Move the schedule's and trace's time zero to ``t0_ns`` (for example a run's start).
+
+        Packets already sent keep their fates; later ones are placed on the new time axis (before
+        ``t0_ns`` they get the settings of profile time zero). Random and correlation states are
+        not touched.
+        """
+        self._t0 = int(t0_ns)
 
     def _rel(self, t_ns: int) -> int:
         rel = t_ns - self._t0 if self._t0 is not None else 0

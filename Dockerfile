@@ -36,6 +36,6 @@ RUN useradd --create-home --uid 1000 --user-group hil \
 USER hil
 
 # fills {t0_ns} from the conductor's file, drops options left empty by unset variables, then
-# execs the command (see hil/compose.py)
+# execs the command (see hil/compose/container.py)
 ENTRYPOINT ["python", "-m", "hil.compose", "exec", "--"]
 CMD ["hil", "--help"]

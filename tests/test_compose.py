@@ -258,7 +258,10 @@ def test_every_service_runs_the_process_cli():
             if sub != "device"
             else next(w for w in by_sub[sub] if w[w.index("--role") + 1] == name.split("-")[1])
         )
-        assert _flags(launched) - {"--set"} <= _flags(argv), (name, _flags(launched) - _flags(argv))
+        # the relay under compose takes t0 from the conductor's run/start instead of --t0-ns
+        # (it must be live before the conductor fixes t0)
+        optional = {"--set"} | ({"--t0-ns"} if sub == "relay" else set())
+        assert _flags(launched) - optional <= _flags(argv), (name, _flags(launched) - _flags(argv))
     conductor = _expanded(services["conductor"]["command"])
     assert conductor[:4] == ["python", "-m", "hil.compose", "conductor"]
 

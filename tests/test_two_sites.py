@@ -29,7 +29,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "deploy" / "netns-two-sites.sh"
 SCENARIO = str(ROOT / "scenarios" / "paper_case2.yaml")
-DURATION = 8.0
+DURATION = 14.0  # the verdict needs a few windows past the transient (8 s was marginal)
 STARTUP = 8.0
 CAN_M = "udp_multicast:239.74.0.1:43101"
 CAN_S = "udp_multicast:239.74.0.2:43102"

@@ -31,6 +31,15 @@ def test_saturated_limit_cycle_is_unstable():
     y = np.clip(5 * np.sin(1.5 * T), -2, 2)  # bounded, never grows, never decays
     v = verdict(y)
     assert v.verdict == "unstable" and "limit cycle" in v.reason
+    assert "longer run" not in v.reason  # 60 s: a last third of 9 windows, 4.6 periods at 0.24 Hz
+
+
+def test_a_short_run_says_its_limit_cycle_evidence_is_short():
+    short = T < 10  # 10 s: 4 windows of 2 s after start, the last third is 2 of them
+    y = 0.3 * np.sin(2 * np.pi * 0.9 * T[short]) + 1.0
+    v = judge(T[short], {"y": y}, start=1.0, round_trip=0.5)
+    assert v.verdict == "unstable" and "limit cycle" in v.reason
+    assert "2 windows" in v.reason and "longer run" in v.reason
 
 
 def test_forced_sine_response_is_stable():

@@ -19,7 +19,9 @@ the part of each signal the input does not explain, window by window:
    ``1 - max_decay`` of the first of them), and is *narrowband*: at least ``min_band_fraction``
    of the residual's power (Welch) lies within a factor 1.5 of its dominant frequency. That is a
    limit cycle, typically bounded by the torque limit; broadband residual is noise (for
-   instance a jittery delay estimate), which a stable loop may well carry;
+   instance a jittery delay estimate), which a stable loop may well carry. When the last third
+   holds fewer than four periods or three windows the reason says so: a short run cannot tell a
+   limit cycle from a slowly settling transient;
 5. **chatter**: over the last third the signal hits both its limits (``|y| >= 0.98 limit``)
    again and again (at least ``min_chatter`` alternations, and, for a periodic input of
    frequency ``f``, more than ``4 f`` alternations per second, since an input that drives the
@@ -156,8 +158,13 @@ def judge_signal(name: str, t: np.ndarray, y: np.ndarray, *, start: float, windo
     if osc > sustained_ratio and last_third[-1] >= (1 - max_decay) * last_third[0]:
         f_peak, frac = band_fraction(ts[tail], ys[tail], input_frequency, harmonics)
         if frac >= min_band_fraction:
+            span = float(ts[tail][-1] - ts[tail][0])
+            periods = span * f_peak if math.isfinite(f_peak) else 0.0
+            short = (f"; seen over only {span:.3g} s ({periods:.2g} periods, {len(last_third)} windows): a "
+                     "longer run tells a limit cycle from a slow transient"
+                     if periods < 4 or len(last_third) < 3 else "")
             return SignalVerdict(name, False, f"{name}: sustained oscillation at {f_peak:.3g} Hz, "
-                                 f"{100 * osc:.3g} % of its RMS, that does not decay (limit cycle)",
+                                 f"{100 * osc:.3g} % of its RMS, that does not decay (limit cycle){short}",
                                  growth, osc, amps.tolist())
         return SignalVerdict(name, True, f"{name}: residual of {100 * osc:.3g} % of its RMS is broadband "
                              f"(only {100 * frac:.3g} % of its power near {f_peak:.3g} Hz): noise, not an "

@@ -475,8 +475,9 @@ def test_magic_then_garbage(tmp_path):
 
 
 def test_corrupt_chunk_in_the_middle(layout, tmp_path):
+    """Skipped and reported by default (tests/test_reader_damage.py has more); strict raises."""
     data, chunks, _, _ = layout
-    start, end, _ = chunks[len(chunks) // 2]
+    start, end, lost = chunks[len(chunks) // 2]
     bad = bytearray(data)
     for i in range(end - 40, end - 20):
         bad[i] ^= 0x5A
@@ -484,11 +485,17 @@ def test_corrupt_chunk_in_the_middle(layout, tmp_path):
     for name, content in (("bad.mcap", bytes(bad)), ("bad_cut.mcap", bytes(bad[:cut]))):
         path = tmp_path / name
         path.write_bytes(content)
-        with open_recording(path) as rec:
+        with open_recording(path, strict=True) as rec:
             with pytest.raises(RecordingError, match=rf"{name}.*chunk at offset {start}"):
                 rec.table(TELEMETRY)
             with pytest.raises(RecordingError, match=name):
                 list(rec.messages())
+        want, _ = expected_for_cut(layout, len(content))
+        with open_recording(path) as rec:
+            assert raw_of(rec) == [m for m in want if m not in lost]
+            assert [d.offset for d in rec.damaged_chunks] == [start]
+            assert rec.lost_messages == len(lost)
+            assert f"damaged chunk at offset {start}" in rec.notes[-1]
 
 
 def test_corrupt_record_structure(layout, tmp_path):

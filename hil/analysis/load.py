@@ -8,9 +8,12 @@ What "robustly" means here:
 
 * a truncated recording (recorder killed, disk full) is read up to its last complete chunk; the
   loss is reported (``truncated``, ``lost_bytes`` and a note);
+* a damaged chunk (it does not decompress or fails its CRC) is skipped by the reader and the
+  rest is read; the loss is reported (``damaged_chunks``, ``lost_messages``, ``damaged_bytes``
+  and notes naming each chunk's offset and time range);
 * a channel the analysis expects but the recording lacks is *named* in ``missing`` (and in a
   note saying which metrics it costs); the rest is still analysed;
-* a channel whose messages cannot be decoded (a damaged chunk) is skipped with a note;
+* a channel whose messages cannot be decoded is skipped with a note;
 * only when nothing can be read at all (not an MCAP file, no message on any channel the
   analysis knows) is a :class:`~hil.errors.RecordingError` raised, naming the file.
 
@@ -166,6 +169,9 @@ class RunData:
         Human-readable remarks: truncation, missing channels, unreadable channels, scenario.
     truncated, lost_bytes, file_bytes
         The reader's truncation report and the file size.
+    damaged_chunks, lost_messages, damaged_bytes
+        Damaged chunks the reader skipped, the messages they held (those with a message index)
+        and their bytes.
     """
 
     path: str
@@ -180,6 +186,9 @@ class RunData:
     truncated: bool = False
     lost_bytes: int = 0
     file_bytes: int = 0
+    damaged_chunks: int = 0
+    lost_messages: int = 0
+    damaged_bytes: int = 0
     topics: list[str] = field(default_factory=list)
 
     @property
@@ -259,6 +268,7 @@ def load_run(
                 f"{rec.lost_bytes} bytes after it are lost"
             )
         notes += [f"reader: {n}" for n in rec.notes]
+        n_open, at = len(rec.notes), len(notes)  # damage found while reading is noted here
         try:
             meta = dict(rec.metadata().get(META_RUN, {}))
             recorder_meta = rec.metadata().get(META_RECORDER, {})
@@ -295,6 +305,7 @@ def load_run(
         readable = [t for t in wanted if t in present]
         if parallel is None:
             parallel = sum(rec.count(t) for t in readable) >= PARALLEL_MESSAGES
+        worker_damage: list[Any] = []
         tables = _read_all(
             rec,
             path,
@@ -302,7 +313,26 @@ def load_run(
             notes,
             parallel=parallel,
             meanwhile=(lambda: while_reading(scenario)) if while_reading else None,
+            damaged=worker_damage,
         )
+        damaged = {d.offset: d for d in rec.damaged_chunks}
+        found = [f"reader: {n}" for n in rec.notes[n_open:]]
+        for d in worker_damage:
+            if d.offset not in damaged:
+                damaged[d.offset] = d
+                found.append(f"reader: {d.note}")
+        lost_messages = sum(d.messages or 0 for d in damaged.values())
+        damaged_bytes = sum(d.size_bytes for d in damaged.values())
+        plural = "s" if len(damaged) != 1 else ""
+        if damaged:
+            unindexed = any(d.messages is None for d in damaged.values())
+            more = " (and those of chunks without an index)" if unindexed else ""
+            found.insert(
+                0,
+                f"the recording has {len(damaged)} damaged chunk{plural}, skipped (see the reader's note{plural}): "
+                f"the rest is read, {lost_messages} messages{more} and {damaged_bytes} bytes are lost",
+            )
+        notes[at:at] = found
         missing = []
         for topic, feeds in expected.items():
             if topic not in present:
@@ -313,9 +343,16 @@ def load_run(
                 notes.append(f"channel {topic!r} holds no message: no {feeds}")
         tables = {t: tab for t, tab in tables.items() if tab["log_time_ns"].size}
         if not any(t in tables for t in FIELDS):
+            why = ""
+            if damaged:
+                first = min(damaged.values(), key=lambda d: d.offset)
+                why = (
+                    f"; {len(damaged)} damaged chunk{plural} skipped, {lost_messages} "
+                    f"messages lost (the first at offset {first.offset}: it {first.reason})"
+                )
             raise RecordingError(
                 f"{path}: no message could be read on any channel the analysis uses "
-                f"(topics in the file: {', '.join(sorted(present)) or 'none'})"
+                f"(topics in the file: {', '.join(sorted(present)) or 'none'}){why}"
             )
         t0 = _t0(meta, tables, source)
         run = RunData(
@@ -331,6 +368,9 @@ def load_run(
             truncated=bool(rec.truncated),
             lost_bytes=int(rec.lost_bytes),
             file_bytes=os.path.getsize(path),
+            damaged_chunks=len(damaged),
+            lost_messages=lost_messages,
+            damaged_bytes=damaged_bytes,
             topics=sorted(present),
         )
     _recorder_notes(run)
@@ -345,8 +385,12 @@ def _read_all(
     *,
     parallel: bool,
     meanwhile: Callable[[], None] | None = None,
+    damaged: list[Any] | None = None,
 ) -> dict[str, dict[str, np.ndarray]]:
-    """Tables of ``topics``; a channel that cannot be read is skipped with a note."""
+    """Tables of ``topics``; a channel that cannot be read is skipped with a note.
+
+    ``damaged`` receives the damaged chunks the worker process found (``rec`` records its own).
+    """
     tables: dict[str, dict[str, np.ndarray]] = {}
     worker = None
     theirs = [t for t in WORKER_TOPICS if t in topics]
@@ -366,8 +410,10 @@ def _read_all(
         meanwhile()
     if worker is not None:
         got = worker.result()
-        if isinstance(got, dict):
-            tables.update(got)
+        if isinstance(got, tuple):
+            tables.update(got[0])
+            if damaged is not None:
+                damaged.extend(got[1])
         else:  # the worker failed: read them here (and report why one cannot be read, if so)
             log.debug("parallel read failed (%s); reading %s here", got, theirs)
             for topic in theirs:
@@ -401,7 +447,8 @@ class _Worker:
         send.close()
         return cls(proc, recv)
 
-    def result(self) -> dict[str, dict[str, np.ndarray]] | str:
+    def result(self) -> tuple[dict[str, dict[str, np.ndarray]], list[Any]] | str:
+        """(tables, damaged chunks found) or why the worker failed."""
         try:
             kind, payload = self.conn.recv()
         except (EOFError, OSError) as exc:
@@ -411,11 +458,12 @@ class _Worker:
             self.proc.join(timeout=10)
         if kind != "ok":
             return str(payload)
-        for tab in payload.values():  # strings travel as fixed-width arrays: cheaper to pickle
+        tables, damaged = payload
+        for tab in tables.values():  # strings travel as fixed-width arrays: cheaper to pickle
             for k, v in tab.items():
                 if v.dtype.kind == "U":
                     tab[k] = v.astype(object)
-        return payload
+        return tables, damaged
 
 
 def _worker_main(path: str, topics: list[str], conn: Any) -> None:
@@ -424,11 +472,12 @@ def _worker_main(path: str, topics: list[str], conn: Any) -> None:
 
         with open_recording(path) as rec:
             tables = _read(rec, topics)
+            damaged = list(rec.damaged_chunks)
         for tab in tables.values():
             for k, v in tab.items():
                 if v.dtype == object and all(isinstance(x, str) for x in v.tolist()):
                     tab[k] = v.astype(str)
-        conn.send(("ok", tables))
+        conn.send(("ok", (tables, damaged)))
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which reads it itself
         conn.send(("error", repr(exc)))
     finally:

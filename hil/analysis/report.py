@@ -123,6 +123,11 @@ def build(m: dict[str, Any]) -> list[tuple]:
             "telemetry, "
             f"{rec['master_ticks']} ticks, {rec['bytes']} bytes"
             + (f", **truncated: {rec['lost_bytes']} bytes lost**" if rec["truncated"] else "")
+            + (
+                f", **{rec['damaged_chunks']} damaged chunk(s) skipped: {rec['lost_messages']} messages lost**"
+                if rec.get("damaged_chunks")
+                else ""
+            )
             + ".",
         )
     )

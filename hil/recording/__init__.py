@@ -3,13 +3,15 @@
 * :class:`McapWriter` writes every channel (JSON messages with a JSON Schema, ``log_time`` the
   receive time and ``publish_time`` the sender stamp, both in ns) for the recorder and the
   simulator.
-* :func:`open_recording` reads a recording (truncated ones included) for analysis:
-  :meth:`Recording.table` gives numpy columns of one topic, :meth:`Recording.messages` decoded
-  messages.
-* :func:`recover` rewrites a truncated recording into a valid indexed one (``hil recover``).
+* :func:`open_recording` reads a recording (truncated ones included; a damaged chunk is skipped
+  and reported) for analysis: :meth:`Recording.table` gives numpy columns of one topic,
+  :meth:`Recording.messages` decoded messages.
+* :func:`recover` rewrites a truncated (or damaged) recording into a valid indexed one
+  (``hil recover``).
 """
 
 from hil.recording.reader import (
+    DamagedChunk,
     RawMessage,
     RecordedMessage,
     Recording,
@@ -20,6 +22,7 @@ from hil.recording.reader import (
 from hil.recording.writer import MCAP_MAGIC, McapWriter, WriterStats
 
 __all__ = [
+    "DamagedChunk",
     "MCAP_MAGIC",
     "McapWriter",
     "RawMessage",

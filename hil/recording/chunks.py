@@ -1,7 +1,7 @@
-"""Reading the contents of chunks: :class:`_Chunk` (where one chunk's data lies) and the
+"""Reading the contents of chunks: :class:`_Chunk` (where one chunk's data lies), the
 :class:`_ChunkAccess` part of :class:`~hil.recording.reader.Recording` that decompresses and
-verifies a chunk, indexes its records, reads its Message Index records and gathers message
-headers with numpy.
+verifies a chunk (skipping a damaged one unless ``strict``, see :class:`DamagedChunk`), indexes
+its records, reads its Message Index records and gathers message headers with numpy.
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ import itertools
 import struct
 import zlib
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -73,18 +73,44 @@ class _Chunk:
     # channel id -> (n, 2) uint64 array of (log_time, offset in the uncompressed data)
     index: dict[int, np.ndarray] | None = None
     loose: bool = False
+    damaged: bool = False  # its data failed to decompress or its CRC: skipped when reading
+
+
+class DamagedChunk(NamedTuple):
+    """A chunk whose data could not be read (it does not decompress, decompresses to the wrong
+    size, or fails its CRC), skipped by a non-strict :class:`~hil.recording.reader.Recording`."""
+
+    offset: int  # file offset of the Chunk record
+    start_ns: int | None  # log time of its first message (the Chunk record's), None if unknown
+    end_ns: int | None  # log time of its last message, None if unknown
+    size_bytes: int  # length of the Chunk record
+    messages: int | None  # messages in it according to its message index; None without one
+    reason: str  # what failed, after "it": "fails its CRC-32 check", "does not decompress (zstd): ..."
+    note: str  # the human-readable remark added to ``Recording.notes``
+
+
+class _ChunkDamaged(RecordingError):
+    """A chunk's data is damaged; ``reason`` says how (the message is the strict-mode error)."""
+
+    def __init__(self, message: str, reason: str) -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 class _ChunkAccess:
     """Chunk data and message headers: a part of :class:`~hil.recording.reader.Recording`.
 
-    Uses the recording's state (``path``, ``validate_crcs``, ``_mm``, ``_dctx``, ``_chunks``,
-    ``_schemas``, ``_channels``) and :meth:`_err` / :meth:`_record` of
-    :class:`~hil.recording.layout._Layout`.
+    Uses the recording's state (``path``, ``validate_crcs``, ``strict``, ``notes``,
+    ``damaged_chunks``, ``_mm``, ``_dctx``, ``_chunks``, ``_schemas``, ``_channels``),
+    :meth:`_err` / :meth:`_record` of :class:`~hil.recording.layout._Layout` and
+    ``Recording.time_range``.
     """
 
     path: str
     validate_crcs: bool
+    strict: bool
+    notes: list[str]
+    damaged_chunks: list[DamagedChunk]
     _mm: mmap.mmap | None
     _dctx: Any
     _chunks: list[_Chunk]
@@ -114,18 +140,71 @@ class _ChunkAccess:
         except RecordingError:
             raise
         except Exception as exc:
-            raise self._err(f"{where} does not decompress ({ch.compression}): {exc}") from None
+            reason = f"does not decompress ({ch.compression}): {exc}"
+            raise self._damage(f"{where} {reason}", reason) from None
         if len(data) != ch.uncompressed_size:
-            raise self._err(
-                f"{where} decompresses to {len(data)} bytes, expected {ch.uncompressed_size}"
-            )
+            reason = f"decompresses to {len(data)} bytes, expected {ch.uncompressed_size}"
+            raise self._damage(f"{where} {reason}", reason)
         if self.validate_crcs and ch.crc and not verified and zlib.crc32(data) != ch.crc:
-            raise self._err(f"{where}: CRC mismatch (the data is damaged)")
+            raise self._damage(f"{where}: CRC mismatch (the data is damaged)", "fails its CRC-32 check")
         return data
 
+    def _damage(self, what: str, reason: str) -> _ChunkDamaged:
+        return _ChunkDamaged(str(self._err(what)), reason)
+
+    def _usable(self, ch: _Chunk, get: Callable[[], bytes]) -> bytes | None:
+        """``get()`` (the chunk's data), or None for a damaged chunk, skipped unless ``strict``."""
+        try:
+            return get()
+        except _ChunkDamaged as exc:
+            if self.strict:
+                raise
+            self._skip_damaged(ch, exc.reason)
+            return None
+
+    def _skip_damaged(self, ch: _Chunk, reason: str) -> None:
+        """Mark ``ch`` damaged; record what is lost in ``damaged_chunks`` and ``notes``."""
+        ch.damaged = True
+        messages: int | None = None
+        try:
+            if ch.index is not None:
+                messages = sum(len(a) for a in ch.index.values())
+            elif ch.index_offsets is not None:
+                parts = [self._chunk_index(ch, cid) for cid in ch.index_offsets]
+                messages = sum(len(a) for a in parts if a is not None)
+        except RecordingError:  # a damaged message index too: the count is unknown
+            messages = None
+        nbytes = ch.data_offset + ch.data_length - ch.offset
+        known = ch.end >= ch.start and ch.end > 0
+        start, end = (ch.start, ch.end) if known else (None, None)
+        if known:
+            first = self.time_range()  # type: ignore[attr-defined]
+            t0 = first[0] if first is not None else ch.start
+            span = (
+                f"log times {ch.start} to {ch.end} ns, {(ch.start - t0) * 1e-9:.3f} s to "
+                f"{(ch.end - t0) * 1e-9:.3f} s after the first message"
+            )
+        else:
+            span = "time range unknown"
+        lost = (
+            f"{messages} messages"
+            if messages is not None
+            else "an unknown number of messages (the chunk has no message index)"
+        )
+        note = f"damaged chunk at offset {ch.offset} skipped: {lost} and {nbytes} bytes lost ({span}); it {reason}"
+        self.damaged_chunks.append(DamagedChunk(ch.offset, start, end, nbytes, messages, reason, note))
+        self.notes.append(note)
+
     def _walk(self, ch: _Chunk, keep_offsets: bool = False) -> None:
-        """Index a chunk by reading its records; collect Schema/Channel records inside it."""
-        data = self._chunk_data(ch)
+        """Index a chunk by reading its records; collect Schema/Channel records inside it.
+
+        A damaged chunk is skipped unless ``strict`` (one with no message index is then empty).
+        """
+        data = self._usable(ch, lambda: self._chunk_data(ch))
+        if data is None:
+            if ch.index is None and ch.index_offsets is None:
+                ch.index = {}
+            return
         n = len(data)
         pos = 0
         index: dict[int, list[int]] = {}
@@ -226,12 +305,15 @@ class _ChunkAccess:
         """:meth:`_chunks_for` plus each chunk's uncompressed data.
 
         The next chunks are decompressed (and CRC-checked) on a helper thread while the caller
-        decodes the current one: zstd and zlib release the GIL.
+        decodes the current one: zstd and zlib release the GIL. A damaged chunk is skipped (and
+        reported, once) unless ``strict``.
         """
-        work = list(self._chunks_for(cids))
+        work = [(ch, rows) for ch, rows in self._chunks_for(cids) if not ch.damaged]
         if len(work) < 16:  # not worth a thread
             for ch, rows in work:
-                yield ch, rows, self._chunk_data(ch)
+                data = self._usable(ch, lambda ch=ch: self._chunk_data(ch))
+                if data is not None:
+                    yield ch, rows, data
             return
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-read") as pool:
             pending: deque[tuple[_Chunk, np.ndarray, Future[bytes]]] = deque()
@@ -244,7 +326,9 @@ class _ChunkAccess:
                     nxt = next(todo, None)
                     if nxt is not None:
                         pending.append((nxt[0], nxt[1], pool.submit(self._chunk_data, nxt[0])))
-                    yield ch, rows, fut.result()
+                    data = self._usable(ch, fut.result)
+                    if data is not None:
+                        yield ch, rows, data
             finally:
                 for *_, fut in pending:
                     fut.cancel()

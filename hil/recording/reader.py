@@ -20,7 +20,7 @@ from mcap.records import Attachment, Channel, Metadata, Schema, Statistics
 
 from hil import messages as _messages
 from hil.errors import RecordingError
-from hil.recording.chunks import _Chunk, _ChunkAccess, _zstd
+from hil.recording.chunks import DamagedChunk, _Chunk, _ChunkAccess, _zstd
 from hil.recording.layout import _Layout
 from hil.recording.records import (  # noqa: F401 - re-exported: hil.recording.reader's names
     MAGIC,
@@ -45,6 +45,7 @@ from hil.recording.recover import RecoveryReport, recover
 from hil.recording.tables import _TableBuilder
 
 __all__ = [
+    "DamagedChunk",
     "RawMessage",
     "RecordedMessage",
     "Recording",
@@ -54,9 +55,11 @@ __all__ = [
 ]
 
 
-def open_recording(path: str | os.PathLike[str], *, validate_crcs: bool = True) -> Recording:
+def open_recording(
+    path: str | os.PathLike[str], *, validate_crcs: bool = True, strict: bool = False
+) -> Recording:
     """Open an MCAP recording for reading (see :class:`Recording`)."""
-    return Recording(path, validate_crcs=validate_crcs)
+    return Recording(path, validate_crcs=validate_crcs, strict=strict)
 
 
 class Recording(_Layout, _ChunkAccess):
@@ -68,11 +71,22 @@ class Recording(_Layout, _ChunkAccess):
     was SIGKILLed, a file still being written) the data section is scanned record by record,
     every complete chunk is kept, and the scan stops at the first incomplete record: ``truncated``
     is set, ``lost_bytes`` counts the bytes after the last complete record, and ``notes`` says
-    what happened. Anything that is not MCAP, or is corrupt before its end (bad record
-    structure, chunk CRC mismatch, a chunk that does not decompress), raises
-    :class:`hil.errors.RecordingError` naming the file. Chunks are verified when read: by the
-    zstd frame checksum during decompression when the frame has one (hil's writer adds it),
-    otherwise by the chunk's CRC-32 (``validate_crcs=False`` skips that pass).
+    what happened. Anything that is not MCAP, or whose structure is corrupt before its end (bad
+    record framing, a bad Chunk or Message Index record), raises
+    :class:`hil.errors.RecordingError` naming the file.
+
+    Chunks are verified when read: by the zstd frame checksum during decompression when the
+    frame has one (hil's writer adds it), otherwise by the chunk's CRC-32 (``validate_crcs=False``
+    skips that pass). A chunk that does not decompress, decompresses to the wrong size or fails
+    its CRC is *damaged*: it is skipped and the rest of the file stays readable; the chunk is
+    listed in ``damaged_chunks`` (with ``lost_messages`` and ``damaged_bytes`` the totals) and a
+    note names its file offset, its time range and what was lost. Damage is found when a chunk is
+    first read (by :meth:`table`, :meth:`messages`, ...; at open only for a chunk without a
+    message index, such as the last one of a truncated file), so these grow as the file is read;
+    :meth:`count` and :attr:`message_count` come from the summary and indexes and still include
+    the messages of damaged chunks. With ``strict=True`` a damaged chunk raises
+    :class:`~hil.errors.RecordingError` instead (``validate_crcs`` only chooses whether the CRC
+    is checked: a chunk failing it is damaged like one that does not decompress).
 
     Messages are decoded with the ``hil.messages`` type whose ``schema_name`` matches the
     channel's schema name, if the recorded JSON Schema is the one this version generates;
@@ -88,20 +102,26 @@ class Recording(_Layout, _ChunkAccess):
         killed); every complete chunk is available.
     lost_bytes
         Bytes after the last complete record (0 for a complete file).
+    damaged_chunks
+        The :class:`DamagedChunk` records of the damaged chunks skipped so far, in the order found.
     notes
-        Human-readable remarks on how the file was read.
+        Human-readable remarks on how the file was read (truncation, damaged chunks, schemas).
     profile, library
         The Header record's fields.
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, validate_crcs: bool = True) -> None:
+    def __init__(
+        self, path: str | os.PathLike[str], *, validate_crcs: bool = True, strict: bool = False
+    ) -> None:
         self.path = os.fspath(path)
         self.truncated = False
         self.lost_bytes = 0
+        self.damaged_chunks: list[DamagedChunk] = []
         self.notes: list[str] = []
         self.profile = ""
         self.library = ""
         self.validate_crcs = validate_crcs
+        self.strict = strict
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
         self._chunks: list[_Chunk] = []
@@ -211,6 +231,16 @@ class Recording(_Layout, _ChunkAccess):
     def chunk_count(self) -> int:
         return sum(not c.loose for c in self._chunks)
 
+    @property
+    def lost_messages(self) -> int:
+        """Messages in the damaged chunks skipped so far (those with a message index)."""
+        return sum(d.messages or 0 for d in self.damaged_chunks)
+
+    @property
+    def damaged_bytes(self) -> int:
+        """Bytes of the damaged chunks skipped so far."""
+        return sum(d.size_bytes for d in self.damaged_chunks)
+
     def time_range(self) -> tuple[int, int] | None:
         """(first, last) log time in ns over all messages, or None if there are none."""
         if not self._chunks:
@@ -317,4 +347,7 @@ class Recording(_Layout, _ChunkAccess):
 
     def __repr__(self) -> str:
         state = f", truncated ({self.lost_bytes} bytes lost)" if self.truncated else ""
+        if self.damaged_chunks:
+            n = len(self.damaged_chunks)
+            state += f", {n} damaged chunk{'s' if n != 1 else ''} skipped"
         return f"<Recording {self.path}: {len(self._topic_ids)} topics{state}>"

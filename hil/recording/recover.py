@@ -46,7 +46,8 @@ def recover(
 
     Keeps the header profile, every schema and channel, the metadata and attachments and every
     message of every complete chunk (payloads, times and sequence numbers unchanged). Works on
-    complete files too (then nothing is lost).
+    complete files too (then nothing is lost). A damaged chunk (one that does not decompress or
+    fails its CRC) is skipped: its bytes count in ``bytes_lost`` and the notes name it.
     """
     from hil.recording.reader import open_recording  # not at the top: reader.py imports this module
     from hil.recording.writer import McapWriter
@@ -107,9 +108,17 @@ def recover(
             raise
         report.messages = n
         report.chunks = writer.stats.chunks
+        report.notes += [d.note for d in rec.damaged_chunks if d.note not in report.notes]
+        report.bytes_lost += rec.damaged_bytes
         if rec.truncated:
             report.notes.append(
                 f"kept {n} messages of {rec.chunk_count} complete chunks; "
                 f"{rec.lost_bytes} bytes lost"
+            )
+        if rec.damaged_chunks:
+            k = len(rec.damaged_chunks)
+            report.notes.append(
+                f"skipped {k} damaged chunk{'s' if k != 1 else ''}: {rec.lost_messages} messages "
+                f"and {rec.damaged_bytes} bytes lost"
             )
     return report

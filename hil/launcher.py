@@ -407,7 +407,9 @@ def execute(lp: LaunchPlan, stop: StopFlag, *, startup_timeout: float = 60.0, pr
             first, devices = START_STAGES
             for name in first:
                 stack.start_one(by_name[name])
-            wait_for({"recorder", "relay"})
+            # the nodes too: once live they are past their imports and real-time, so the devices'
+            # 1 kHz SCHED_FIFO loops cannot starve their start on a small machine
+            wait_for(set(first))
             # the scenario starts DEVICE_T0_MARGIN after the devices are launched
             lp.t0_ns = time.time_ns() + int(t0_margin * 1e9)
             from hil.messages import RunStart, encode

@@ -142,9 +142,11 @@ class Node:
             timing = zn.publisher(f"{self.role}/timing", control=False)
             zn.subscribe(self.rx_suffix, self.on_sample)
             self.extra_subscriptions(zn)
+            # alive from here, before the handshake: hil run starts the devices only once both
+            # nodes are up (and already real-time), so the devices' loops cannot starve their start
+            zn.declare_alive()
             if not self.handshake(client, stop):
                 return 0
-            zn.declare_alive()
             log.info("%s node running at %g Hz on %s (%s)", self.role, self.rate, self.opts.can, rt_note)
             report_every = max(1, int(round(self.rate)))
             self.watch = DeviceWatch(client, self.role)

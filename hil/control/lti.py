@@ -27,7 +27,6 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from scipy import signal
 
 from hil.models.tf import Tf
 
@@ -38,6 +37,8 @@ def _realise(tf: Tf) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """A balanced-ish state-space realisation of a proper ``tf`` (controllable form, then scaled)."""
     if not tf.is_proper:
         raise ValueError(f"cannot realise an improper transfer function (relative degree {tf.relative_degree})")
+    from scipy import signal  # here, not at the top: scipy.signal takes ~1 s to import on 2 vCPUs
+
     a, b, c, d = signal.tf2ss(tf.num, tf.den)
     if a.size:
         # diagonal similarity scaling keeps the companion form's entries of similar magnitude
@@ -100,6 +101,8 @@ class DiscreteStateSpace:
         if a.size == 0:
             return cls(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), d, dt)
         method_name = {"zoh": "zoh", "tustin": "bilinear"}[method]
+        from scipy import signal
+
         ad, bd, cd, dd, _ = signal.cont2discrete((a, b, c, d), dt, method=method_name)
         return cls(ad, bd, cd, dd, dt)
 

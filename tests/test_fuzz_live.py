@@ -80,13 +80,18 @@ SCRIPT = textwrap.dedent(r"""
             with lock:
                 seen[key].append(payload)
 
-        while not {"master", "slave"} <= alive:
+        # the nodes are live before their drivers; the samples flow once the devices are up too
+        while not {"master", "slave", "device-master", "device-slave"} <= alive:
             if run.poll() is not None or time.monotonic() > t_end:
                 raise SystemExit(f"the nodes did not come up: rc {run.poll()}")
             time.sleep(0.1)
         result["nodes_up_after_s"] = time.monotonic() - launched  # the run lasts 12 s from about 4 s on
         subs = [zn.subscribe(key, keep) for key in seen]
-        time.sleep(1.5)  # the scenario clock has started; keep what the nodes receive, to replay it
+        # keep what the nodes receive, to replay it: 1.5 s of it once both links carry samples
+        t_keep = time.monotonic() + 10
+        while time.monotonic() < t_keep and not all(seen.values()):
+            time.sleep(0.05)
+        time.sleep(1.5)
         for sub in subs:  # then stop listening: the fuzzer needs the CPU
             sub.undeclare()
         result["kept"] = {key: len(v) for key, v in seen.items()}

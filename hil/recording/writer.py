@@ -1,44 +1,10 @@
-"""A chunked, indexed MCAP writer with a fast message path.
+"""A chunked, indexed MCAP writer with a fast message path: :class:`McapWriter` (its open chunk
+and hot path are :mod:`hil.recording.chunking`, the records it writes and the threaded output
+:mod:`hil.recording.output`) and :class:`WriterStats`.
 
-Every record except the per-message ones is built with the ``mcap`` package
-(:mod:`mcap.records` and :class:`mcap.data_stream.RecordBuilder`). Message records are packed
-here: one precompiled :class:`struct.Struct` header per message, appended with the payload to the
-open chunk's list of parts (joined once when the chunk closes: cheaper than growing a
-``bytearray``), and the per-channel message indexes of the open chunk are flat
-``[log_time, offset, ...]`` lists turned into Message Index records with numpy at close. The
-hot path is a closure over cell variables (``McapWriter.write`` is an instance attribute), so a
-``write()`` costs a fraction of :meth:`mcap.writer.Writer.add_message`; see
-``benchmarks/bench_mcap_writer.py``.
-
-Layout of a file (what :class:`mcap.writer.Writer` writes, except that Schema and Channel records
-go into the data section *outside* chunks, each written and flushed the moment it is registered,
-hence always before the first chunk that uses it; a file cut anywhere can be decoded up to its
-last complete chunk, and every channel is known even if no chunk survived)::
-
-    magic Header [Schema|Channel|Metadata|Attachment]* (Chunk MessageIndex*)* ... DataEnd
-    summary: Schema* Channel* Statistics ChunkIndex* AttachmentIndex* MetadataIndex*
-             SummaryOffset* Footer magic
-
-Chunk closing: when the chunk exceeds ``chunk_size`` bytes (uncompressed), when it gets
-``flush_interval`` seconds old (``time.monotonic`` since its first message), on
-:meth:`McapWriter.flush` and on :meth:`McapWriter.finish`. Age is watched by a small daemon
-ticker thread waking every ``flush_interval / 5``: it flags a chunk that will be due before its
-next wake, and the next ``write()`` closes it (one flag test per write, no clock read); a
-``thread_safe`` writer's ticker closes it itself, so data reach the file even when no messages
-come. :meth:`McapWriter.flush_if_due` does the check for a caller's own timer. A closed chunk is
-compressed and written, followed by its message indexes, and the Python file object is flushed so
-that another process (or ``hil recover`` after a SIGKILL) sees every complete chunk; there is no
-``fsync``.
-
-With ``threaded=True`` CRC, compression and file writes of closed chunks run, in order, on one
-worker thread (zstd and zlib release the GIL); :meth:`McapWriter.flush` waits until everything is
-on the file. That suits a caller that mostly waits (the recorder: a chunk close no longer stalls
-``write`` for the few milliseconds compression takes, the worst ``write`` drops from about 5 ms
-to about 1 ms). A CPU-bound caller (the simulator) is faster with the default
-``threaded=False``: the worker has to win the GIL back from the busy caller after every C call
-(up to the 5 ms switch interval each), falls behind, and ``write`` then waits for it. The bytes
-written do not depend on the threading, only on the messages and on where chunks close: for
-byte-identical output (the deterministic simulator) use ``flush_interval=None``.
+Chunks close on size, on age (``flush_interval``), on :meth:`McapWriter.flush` and on
+:meth:`McapWriter.finish`; the bytes written depend only on the messages and on where chunks
+close, so ``flush_interval=None`` gives byte-identical output for identical input.
 
 A writer is not thread-safe unless created with ``thread_safe=True`` (one lock around every
 public method, for a recorder that writes from several callback threads).
@@ -47,58 +13,29 @@ public method, for a recorder that writes from several callback threads).
 from __future__ import annotations
 
 import os
-import struct
-import sys
 import threading
-import time
 import weakref
-import zlib
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import IO, Any
 
-import numpy as np
-from mcap.data_stream import RecordBuilder
-from mcap.opcode import Opcode
 from mcap.records import (
     Attachment,
     AttachmentIndex,
     Channel,
-    Chunk,
     ChunkIndex,
-    DataEnd,
-    Footer,
-    Header,
     Metadata,
     MetadataIndex,
     Schema,
-    Statistics,
-    SummaryOffset,
 )
 
 from hil import __version__
 from hil import messages as _messages
 from hil.errors import RecordingError
+from hil.recording.chunking import _Chunking, _ticker
+from hil.recording.output import MCAP_MAGIC, _compressor, _Output
 
 __all__ = ["MCAP_MAGIC", "McapWriter", "WriterStats"]
-
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-
-# opcode, record length, channel id, sequence, log time, publish time (then the payload)
-_MESSAGE_HEADER = struct.Struct("<BQHIQQ")
-_MESSAGE_OPCODE = int(Opcode.MESSAGE)
-_MESSAGE_FIXED = 2 + 4 + 8 + 8  # record content before the payload
-_MESSAGE_INDEX_HEADER = struct.Struct("<BQHI")
-_LITTLE_ENDIAN = sys.byteorder == "little"
-
-try:  # optional, like in the mcap package
-    import zstandard as _zstd
-except ImportError:  # pragma: no cover - zstandard is a dependency
-    _zstd = None
-try:
-    import lz4.frame as _lz4  # type: ignore[import-not-found]
-except ImportError:  # pragma: no cover - optional
-    _lz4 = None
 
 
 class WriterStats:
@@ -113,8 +50,8 @@ class WriterStats:
         self.message_end_time = 0
 
 
-class McapWriter:
-    """Write an indexed, chunked MCAP file; see the module docstring for the layout.
+class McapWriter(_Chunking, _Output):
+    """Write an indexed, chunked MCAP file; see :mod:`hil.recording.output` for the layout.
 
     Parameters
     ----------
@@ -134,7 +71,8 @@ class McapWriter:
         zstd level; 1 is the fast default (about 7x on hil telemetry).
     threaded
         Compress and write closed chunks on a worker thread: for a caller that mostly waits,
-        such as the recorder; a CPU-bound caller is faster without (see the module docstring).
+        such as the recorder; a CPU-bound caller is faster without (see
+        :mod:`hil.recording.output`).
     thread_safe
         Guard every public method with a lock.
     max_pending_chunks
@@ -160,24 +98,7 @@ class McapWriter:
             raise ValueError(f"chunk_size must be positive, got {chunk_size}")
         if flush_interval is not None and not flush_interval > 0:
             raise ValueError(f"flush_interval must be positive or None, got {flush_interval}")
-        if compression in ("none", ""):
-            compression = ""
-            self._compress: Callable[[Any], bytes] = _identity
-        elif compression == "zstd":
-            if _zstd is None:  # pragma: no cover
-                raise RecordingError("zstd compression needs the 'zstandard' package")
-            # the frame checksum (xxhash64, nearly free) lets readers verify a chunk while
-            # decompressing it, without a separate CRC-32 pass (the chunk CRC is written too)
-            self._compress = _zstd.ZstdCompressor(
-                level=compression_level, write_checksum=True
-            ).compress
-        elif compression == "lz4":
-            if _lz4 is None:
-                raise RecordingError("lz4 compression needs the 'lz4' package")
-            self._compress = _lz4.compress
-        else:
-            raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', got {compression!r}")
-        self._compression = compression
+        self._compression, self._compress = _compressor(compression, compression_level)
 
         if isinstance(path_or_stream, str | os.PathLike):
             self.path: str | None = os.fspath(path_or_stream)
@@ -386,96 +307,6 @@ class McapWriter:
         """Encode ``msg`` with :func:`hil.messages.encode` and :meth:`write` it."""
         self.write(channel_id, log_time_ns, _messages.encode(msg), publish_time_ns, sequence)
 
-    def _install_fast_path(self) -> None:
-        """Bind ``self.write`` to a closure over the open chunk's state.
-
-        Cell variables are much cheaper than instance attributes on CPython, and ``write`` is the
-        one call made millions of times. ``self._take_chunk()`` swaps the open chunk out,
-        ``self._chunk_age()`` tells how long ago its first message came (``None`` if empty).
-        """
-        pack = _MESSAGE_HEADER.pack
-        chunk_size = self.chunk_size
-        monotonic = time.monotonic
-        close_chunk = self._close_chunk
-        new_index = self._new_channel_index
-
-        parts: list[bytes] = []  # message headers and payloads of the open chunk, joined on close
-        append = parts.append
-        size = 0  # bytes in ``parts``
-        idx: dict[int, list[int]] = {}  # channel -> [log_time, offset, log_time, offset, ...]
-        t_first = 0.0  # monotonic time of the open chunk's first message
-        due = False  # set by the ticker thread when the open chunk is about flush_interval old
-
-        def write(
-            channel_id: int,
-            log_time_ns: int,
-            data: bytes | bytearray | memoryview,
-            publish_time_ns: int | None = None,
-            sequence: int = 0,
-        ) -> None:
-            nonlocal size, t_first
-            off = size
-            try:
-                lst = idx[channel_id]
-            except KeyError:
-                lst = idx[channel_id] = new_index(channel_id)
-            if type(data) is not bytes:
-                data = bytes(data)  # the caller may reuse its buffer
-            n = len(data)
-            try:
-                append(
-                    pack(
-                        5,
-                        22 + n,
-                        channel_id,
-                        sequence,
-                        log_time_ns,
-                        log_time_ns if publish_time_ns is None else publish_time_ns,
-                    )
-                )
-            except struct.error as exc:
-                raise ValueError(
-                    f"bad message fields (channel {channel_id}, log_time {log_time_ns}, "
-                    f"publish_time {publish_time_ns}, sequence {sequence}): {exc}"
-                ) from None
-            append(data)
-            size = off + 31 + n
-            lst.append(log_time_ns)
-            lst.append(off)
-            if not off:
-                t_first = monotonic()
-            if size > chunk_size or due:
-                close_chunk()
-
-        def take_chunk() -> tuple[list[bytes], int, dict[int, list[int]]]:
-            nonlocal parts, append, size, idx, due
-            taken = parts, size, idx
-            due = False
-            parts = []
-            append = parts.append
-            size = 0
-            idx = {}
-            return taken
-
-        def chunk_age() -> float | None:
-            return monotonic() - t_first if size else None
-
-        def mark_due() -> None:
-            nonlocal due
-            due = True
-
-        self.write = write  # type: ignore[method-assign]
-        self._take_chunk = take_chunk
-        self._chunk_age = chunk_age
-        self._mark_due = mark_due
-
-    def _new_channel_index(self, channel_id: int) -> list[int]:
-        if self._closed:
-            raise RecordingError(f"{self._name}: write() after finish()")
-        if channel_id not in self._channels:
-            raise ValueError(f"channel id {channel_id!r} is not registered")
-        return []
-
     def flush_if_due(self, margin: float = 0.0) -> bool:
         """Close the open chunk if it is at least ``flush_interval - margin`` seconds old.
 
@@ -490,36 +321,6 @@ class McapWriter:
             self._close_chunk()
             return True
         return False
-
-    def _close_chunk(self) -> None:
-        """Hand the open chunk to the worker (or write it now); start a new one."""
-        parts, size, idx = self._take_chunk()
-        if not size:
-            return
-        start = end = -1
-        counts = self._channel_counts
-        n_messages = 0
-        for cid, flat in idx.items():
-            n = len(flat) >> 1
-            if not n:
-                continue
-            counts[cid] += n
-            n_messages += n
-            times = flat[0::2]
-            lo, hi = min(times), max(times)
-            if start < 0 or lo < start:
-                start = lo
-            if hi > end:
-                end = hi
-        st = self.stats
-        if st.message_count == 0:
-            st.message_start_time, st.message_end_time = start, end
-        else:
-            st.message_start_time = min(st.message_start_time, start)
-            st.message_end_time = max(st.message_end_time, end)
-        st.message_count += n_messages
-        st.chunks += 1
-        self._submit(self._job_chunk, parts, idx, start, end)
 
     # ----------------------------------------------------------------------------------------
     # other records
@@ -602,231 +403,9 @@ class McapWriter:
         if self._failed is not None:
             self._raise_failed()
 
-    def _raise_failed(self) -> None:
-        exc = self._failed
-        raise RecordingError(f"{self._name}: writing failed: {exc}") from exc
-
-    # ----------------------------------------------------------------------------------------
-    # jobs: everything that touches the stream runs here, in submission order
-    # ----------------------------------------------------------------------------------------
-
-    def _submit(self, fn: Callable[..., None], *args: Any) -> None:
-        if self._failed is not None:
-            self._raise_failed()
-        if self._executor is None:
-            try:
-                fn(*args)
-            except Exception as exc:
-                self._failed = exc
-                self._raise_failed()
-            return
-        pending = self._pending
-        while pending and pending[0].done():
-            pending.pop(0)
-        while len(pending) >= self._max_pending:
-            pending.pop(0).result()  # exceptions are recorded in _failed by _run
-        pending.append(self._executor.submit(self._run, fn, args))
-        if self._failed is not None:
-            self._raise_failed()
-
-    def _run(self, fn: Callable[..., None], args: tuple[Any, ...]) -> None:
-        if self._failed is not None:
-            return  # never write after a failed write: the file would be inconsistent
-        try:
-            fn(*args)
-        except BaseException as exc:
-            self._failed = exc
-
-    def _drain(self) -> None:
-        for fut in self._pending:
-            fut.result()
-        self._pending.clear()
-        if self._failed is not None:
-            self._raise_failed()
-
-    def _out(self, data: bytes | bytearray | memoryview) -> None:
-        self._stream.write(data)
-        self._pos += len(data)
-        self._data_crc = zlib.crc32(data, self._data_crc)
-
-    def _job_start(self, profile: str, library: str) -> None:
-        rb = RecordBuilder()
-        Header(profile=profile, library=library).write(rb)
-        self._out(MCAP_MAGIC + rb.end())
-        self._stream.flush()
-
-    def _job_record(self, record: Any, indexed: bool) -> None:
-        rb = RecordBuilder()
-        record.write(rb)
-        data = rb.end()
-        offset = self._pos
-        self._out(data)
-        self._stream.flush()
-        if not indexed:
-            return
-        if isinstance(record, Metadata):
-            self._metadata_indexes.append(
-                MetadataIndex(offset=offset, length=len(data), name=record.name)
-            )
-        else:
-            self._attachment_indexes.append(
-                AttachmentIndex(
-                    offset=offset,
-                    length=len(data),
-                    log_time=record.log_time,
-                    create_time=record.create_time,
-                    data_size=len(record.data),
-                    name=record.name,
-                    media_type=record.media_type,
-                )
-            )
-
-    def _job_chunk(
-        self, parts: list[bytes], idx: dict[int, list[int]], start: int, end: int
-    ) -> None:
-        buf = b"".join(parts)
-        del parts[:]
-        crc = zlib.crc32(buf)
-        compressed = self._compress(buf)
-        chunk = Chunk(
-            compression=self._compression,
-            data=compressed,
-            message_start_time=start,
-            message_end_time=end,
-            uncompressed_crc=crc,
-            uncompressed_size=len(buf),
-        )
-        rb = RecordBuilder()
-        chunk.write(rb)
-        chunk_record = rb.end()
-        chunk_offset = self._pos
-        index_start = chunk_offset + len(chunk_record)
-        indexes = []
-        offsets: dict[int, int] = {}
-        pos = index_start
-        for cid, flat in idx.items():
-            if not flat:
-                continue
-            rec = _message_index_record(cid, flat)
-            offsets[cid] = pos
-            pos += len(rec)
-            indexes.append(rec)
-        self._out(chunk_record)
-        self._out(b"".join(indexes))
-        self._stream.flush()
-        self._chunk_indexes.append(
-            ChunkIndex(
-                message_start_time=start,
-                message_end_time=end,
-                chunk_start_offset=chunk_offset,
-                chunk_length=len(chunk_record),
-                message_index_offsets=offsets,
-                message_index_length=pos - index_start,
-                compression=self._compression,
-                compressed_size=len(compressed),
-                uncompressed_size=len(buf),
-            )
-        )
-
-    def _job_data_end(self) -> None:
-        rb = RecordBuilder()
-        DataEnd(data_section_crc=self._data_crc).write(rb)
-        self._out(rb.end())
-
-    def _write_summary(self) -> None:
-        summary_start = self._pos
-        rb = RecordBuilder()
-        groups: list[SummaryOffset] = []
-
-        def group(opcode: Opcode, records: list[Any]) -> None:
-            if not records:
-                return
-            begin = rb.count
-            for r in records:
-                r.write(rb)
-            groups.append(
-                SummaryOffset(
-                    group_opcode=opcode,
-                    group_start=summary_start + begin,
-                    group_length=rb.count - begin,
-                )
-            )
-
-        st = self.stats
-        statistics = Statistics(
-            message_count=st.message_count,
-            schema_count=len(self._schemas),
-            channel_count=len(self._channels),
-            attachment_count=len(self._attachment_indexes),
-            metadata_count=self._metadata_count,
-            chunk_count=st.chunks,
-            message_start_time=st.message_start_time,
-            message_end_time=st.message_end_time,
-            channel_message_counts=dict(self._channel_counts),
-        )
-        group(Opcode.SCHEMA, list(self._schemas.values()))
-        group(Opcode.CHANNEL, list(self._channels.values()))
-        group(Opcode.STATISTICS, [statistics])
-        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
-        group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
-        group(Opcode.METADATA_INDEX, self._metadata_indexes)
-        summary_offset_start = summary_start + rb.count
-        for g in groups:
-            g.write(rb)
-        summary = rb.end()
-        footer_prefix = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start)
-        summary_crc = zlib.crc32(footer_prefix, zlib.crc32(summary))
-        fb = RecordBuilder()
-        Footer(
-            summary_start=summary_start,
-            summary_offset_start=summary_offset_start,
-            summary_crc=summary_crc,
-        ).write(fb)
-        self._stream.write(summary + fb.end() + MCAP_MAGIC)
-        self._pos += len(summary) + 29 + 8
-
     def __repr__(self) -> str:
         state = "finished" if self._closed else "open"
         return f"<McapWriter {self._name} {state}, {len(self._channels)} channels>"
-
-
-def _message_index_record(channel_id: int, flat: list[int]) -> bytes:
-    """A Message Index record from a flat ``[log_time, offset, ...]`` list, sorted by log time."""
-    arr = np.array(flat, dtype=np.uint64)
-    if arr.size > 2:
-        times = arr[0::2]
-        if (times[1:] < times[:-1]).any():
-            pairs = arr.reshape(-1, 2)
-            arr = pairs[np.argsort(times, kind="stable")].reshape(-1)
-    if not _LITTLE_ENDIAN:  # pragma: no cover
-        arr = arr.byteswap()
-    body = arr.tobytes()
-    return (
-        _MESSAGE_INDEX_HEADER.pack(Opcode.MESSAGE_INDEX, 6 + len(body), channel_id, len(body))
-        + body
-    )
-
-
-def _ticker(ref: weakref.ref[McapWriter], stop: threading.Event, period: float) -> None:
-    """Flag (or, for a thread-safe writer, close) the open chunk when it is due."""
-    while not stop.wait(period):
-        writer = ref()
-        if writer is None:
-            return
-        age = writer._chunk_age()
-        if age is not None and age + period >= writer.flush_interval:  # type: ignore[operator]
-            if writer._lock is not None:
-                try:
-                    writer.flush_if_due(period)
-                except Exception:  # recorded in _failed; raised to the caller's next call
-                    return
-            else:
-                writer._mark_due()
-        del writer
-
-
-def _identity(data: bytes) -> bytes:
-    return data
 
 
 def _locked(fn: Callable[..., Any], lock: threading.RLock) -> Callable[..., Any]:

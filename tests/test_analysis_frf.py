@@ -11,7 +11,7 @@ from hil import assembly
 from hil.analysis.frf import closed_loop_response, empirical_frf
 from hil.analysis.metrics import analyze
 from hil.control.master import imc_filter
-from tests.test_analysis_synth import constant_events, scenario, write_recording
+from tests.analysis_synth import constant_events, scenario, write_recording
 
 CHIRP = [
     "operator.type=chirp",

@@ -12,7 +12,7 @@ import pytest
 from hil.analysis.metrics import analyze
 from hil.cli.analyze import main
 from hil.simulation import run_simulation
-from tests.test_analysis_synth import scenario, write_recording
+from tests.analysis_synth import scenario, write_recording
 
 G = 9.81
 DURATION = 20.0

@@ -8,7 +8,7 @@ import pytest
 from hil.analysis import network
 from hil.analysis.metrics import analyze
 from hil.messages import RelayEvent
-from tests.test_analysis_synth import NS, scenario, write_recording
+from tests.analysis_synth import NS, scenario, write_recording
 
 MS = 1_000_000  # ns
 

@@ -9,7 +9,7 @@ import pytest
 
 from hil.analysis.metrics import analyze
 from hil.analysis.passivity import passivity_observer
-from tests.test_analysis_synth import scenario, write_recording
+from tests.analysis_synth import scenario, write_recording
 
 DT = 1e-3
 

@@ -8,7 +8,7 @@ import pytest
 from hil.analysis.metrics import analyze
 from hil.analysis.timing import frame_bits, tick_jitter
 from hil.messages import CanFrame, ForceReading, LoopTiming, MotorCommand, MotorReply, ReceiverStats
-from tests.test_analysis_synth import NS, scenario, write_recording
+from tests.analysis_synth import NS, scenario, write_recording
 
 
 def reference_bits(ident: int, extended: bool, dlc: int, data_hex: str) -> int:

@@ -9,7 +9,7 @@ import pytest
 
 from hil.analysis.metrics import analyze
 from hil.analysis.transparency import sine_fit, step_response, tracking_metrics
-from tests.test_analysis_synth import constant_events, scenario, write_recording
+from tests.analysis_synth import constant_events, scenario, write_recording
 
 DT = 1e-3
 TAU = 0.5  # s

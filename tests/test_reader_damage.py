@@ -23,7 +23,7 @@ from mcap.stream_reader import breakup_chunk
 from hil.errors import RecordingError
 from hil.recording import open_recording, recover
 from hil.simulation import run_simulation
-from tests.test_analysis_synth import scenario
+from tests.analysis_synth import scenario
 from tests.test_recording_writer import PREFIX, sample_items, write_items
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,7 +7,7 @@ import math
 import control
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
@@ -130,6 +130,7 @@ def test_delay_line_interpolates_a_ramp_exactly(k, frac):
 @given(st.lists(st.floats(min_value=-1e3, max_value=1e3, allow_nan=False), min_size=1, max_size=80),
        st.integers(min_value=0, max_value=100))
 @settings(max_examples=200, deadline=None)
+@example(values=[0.0] * 14, k=13)  # 13 * 0.001 / 0.001 = 13.000000000000002: must not blend in the next sample
 def test_delay_line_integer_delays_return_stored_samples(values, k):
     line = DelayLine(DT, 0.05, initial=-7.0)
     for v in values:

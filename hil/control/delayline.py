@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+_SNAP = 1e-9  # ticks: a delay this close to a multiple of dt reads the stored sample exactly
+
 
 class DelayLine:
     """History of a signal written once per tick, read back at any delay in ``[0, max_delay]``.
@@ -55,6 +57,11 @@ class DelayLine:
             pos = self._max_pos
         k = int(pos)
         frac = pos - k
+        if frac < _SNAP:
+            frac = 0.0
+        elif frac > 1.0 - _SNAP:  # k * dt in floating point lands just past the sample: take it
+            k += 1
+            frac = 0.0
         i0 = self._head - k
         buf = self._buf
         y0 = buf[i0]  # negative indices wrap around the ring

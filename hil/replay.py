@@ -9,12 +9,15 @@ to ``t0``) is the nearest. Outside the recorded span the nearest end packet is u
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
 
 from hil.errors import RecordingError
 from hil.netem import PacketFate
+
+log = logging.getLogger(__name__)
 
 
 class ReplaySampler:
@@ -51,6 +54,9 @@ def replay_samplers(path: str | Path) -> tuple[ReplaySampler, ReplaySampler]:
             t0 = int(starts[0]) if starts.size else 0
         ev = rec.table("relay/events", ["direction", "seq", "t_in_ns", "delay_ns", "dropped", "duplicated",
                                         "corrupted", "copy"])
+        if rec.damaged_chunks:
+            log.warning("%s: %d damaged chunk(s) skipped (%d messages lost): packets sent in their span take "
+                        "the fate of the nearest recorded packet", path, len(rec.damaged_chunks), rec.lost_messages)
     out = []
     for direction in ("m2s", "s2m"):
         sel = ev["direction"] == direction

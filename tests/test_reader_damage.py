@@ -168,6 +168,18 @@ def test_recover_skips_the_damaged_chunk(damaged, tmp_path):
     assert any(f"damaged chunk at offset {chunks[k]['offset']}" in n for n in report.notes)
     with open_recording(fixed) as rec:
         assert rec.message_count == report.messages and rec.damaged_chunks == []
+    assert report.damaged_chunks == 1 and report.lost_messages == len(chunks[k]["messages"])
+
+
+def test_recover_cli_json_names_the_damaged_chunk(damaged, tmp_path):
+    path, chunks, k, _ = damaged
+    proc = subprocess.run([sys.executable, "-m", "hil", "recover", str(path), "-o", str(tmp_path / "f.mcap"),
+                           "--json"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["damaged_chunks"] == 1
+    assert out["lost_messages"] == len(chunks[k]["messages"])
+    assert out["bytes_lost"] == chunks[k]["length"]
 
 
 def test_undamaged_file_reports_no_loss(intact):
@@ -286,3 +298,18 @@ def test_damage_found_only_by_the_worker_process_is_reported(sim_pair, tmp_path)
         assert sum(f"damaged chunk at offset {target.offset}" in n for n in run.notes) == 1
         assert any("1 damaged chunk" in n for n in run.notes)
     assert runs[0].notes == runs[1].notes
+
+
+def test_delays_from_a_damaged_recording_warns(sim_pair, caplog):
+    from hil.replay import replay_samplers
+
+    good, bad, chunks, k = sim_pair
+    with caplog.at_level("WARNING", logger="hil.replay"):
+        replay_samplers(good)
+    assert not caplog.records
+    with caplog.at_level("WARNING", logger="hil.replay"):
+        fwd, bwd = replay_samplers(bad)
+    (record,) = caplog.records
+    assert "1 damaged chunk(s) skipped" in record.getMessage()
+    assert f"({len(chunks[k]['messages'])} messages lost)" in record.getMessage()
+    assert fwd.send(0).deliveries  # the rest still replays

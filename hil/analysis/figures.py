@@ -157,6 +157,12 @@ def _save(fig: Any, plt: Any, path: Path) -> Path:
     return path
 
 
+def _legend(ax: Any, **kwargs: Any) -> None:
+    """``ax.legend`` when something is labelled (a very short run may plot nothing)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kwargs)
+
+
 def _title(an: Any) -> str:
     scen = an.run.scenario
     name = scen.name if scen is not None else Path(an.run.path).stem
@@ -191,7 +197,7 @@ def stability_conditions(an: Any, directory: Path, plt: Any) -> Path | None:
         ax.set_xlabel("frequency (rad/s)")
         ax.set_ylabel("magnitude (dB)")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(loc="best", fontsize=7)
+        _legend(ax, loc="best", fontsize=7)
     fig.suptitle(f"{_title(an)}: stability conditions ({rep.controller})", fontsize=10)
     return _save(fig, plt, directory / "stability_conditions.png")
 
@@ -219,7 +225,7 @@ def delay_trace(an: Any, directory: Path, plt: Any) -> Path | None:
     ax.set_ylabel("delay (ms)")
     ax.set_title(f"{_title(an)}: time delay in the communication channel")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax, loc="best", fontsize=8)
     return _save(fig, plt, directory / "delay_trace.png")
 
 
@@ -244,7 +250,7 @@ def transparency_figure(an: Any, directory: Path, plt: Any) -> Path | None:
                 color="0.5",
                 label=f"K_p x_m(t - {an.t_ms * 1e3:.0f} ms)",
             )
-        a1.legend(loc="best", fontsize=8)
+        _legend(a1, loc="best", fontsize=8)
     a1.set_ylabel("position (rad)")
     a1.set_title(f"{_title(an)}: transparency response, {kind} input")
     a1.grid(True, alpha=0.3)
@@ -253,7 +259,7 @@ def transparency_figure(an: Any, directory: Path, plt: Any) -> Path | None:
     a2.set_xlabel("time (s)")
     a2.set_ylabel("force (N m)")
     a2.grid(True, alpha=0.3)
-    a2.legend(loc="best", fontsize=8)
+    _legend(a2, loc="best", fontsize=8)
     return _save(fig, plt, directory / "transparency.png")
 
 
@@ -283,7 +289,7 @@ def delay_histogram(an: Any, directory: Path, plt: Any) -> Path | None:
             )
         ax.set_title(f"{name} delay")
         ax.set_xlabel("delay (ms)")
-        ax.legend(loc="best", fontsize=8)
+        _legend(ax, loc="best", fontsize=8)
     axes[0].set_ylabel("density (1/ms)")
     return _save(fig, plt, directory / "delay_histogram.png")
 
@@ -308,7 +314,7 @@ def estimators_figure(an: Any, directory: Path, plt: Any) -> Path | None:
     a2.set_xlabel("time (s)")
     for a in (a1, a2):
         a.grid(True, alpha=0.3)
-        a.legend(loc="best", fontsize=8)
+        _legend(a, loc="best", fontsize=8)
     return _save(fig, plt, directory / "estimators.png")
 
 
@@ -337,7 +343,7 @@ def envelope_figure(an: Any, directory: Path, plt: Any) -> Path | None:
     ax.set_ylabel("residual RMS per window")
     ax.set_title(f"{_title(an)}: verdict {v.verdict} ({v.window_s:g} s windows)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax, loc="best", fontsize=8)
     return _save(fig, plt, directory / "envelope.png")
 
 
@@ -357,7 +363,7 @@ def passivity_figure(an: Any, directory: Path, plt: Any) -> Path | None:
         f"{_title(an)}: passivity observer, {'passive' if p.passive else 'NOT passive'} (min E {p.min_energy:.3g} J)"
     )
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax, loc="best", fontsize=8)
     return _save(fig, plt, directory / "passivity.png")
 
 
@@ -403,7 +409,7 @@ def frf_figure(an: Any, directory: Path, plt: Any) -> Path | None:
     for a in (a1, a2, a3):
         a.grid(True, which="both", alpha=0.3)
     a3.set_xlim(f_lo / 1.5, f_hi * 1.5)  # shared x: the input's band, not up to Nyquist
-    a1.legend(loc="best", fontsize=8)
+    _legend(a1, loc="best", fontsize=8)
     return _save(fig, plt, directory / "frf.png")
 
 
@@ -425,5 +431,5 @@ def jitter_figure(an: Any, directory: Path, plt: Any) -> Path | None:
     ax.set_ylabel("ticks")
     ax.set_title(f"{_title(an)}: loop jitter from the telemetry stamps")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax, loc="best", fontsize=8)
     return _save(fig, plt, directory / "loop_jitter.png")

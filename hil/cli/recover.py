@@ -30,7 +30,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"input": str(args.input), "output": str(args.output), "truncated": report.truncated,
                           "messages": report.messages, "chunks": report.chunks, "bytes_lost": report.bytes_lost,
-                          "channels": report.channels, "notes": list(report.notes)}, indent=1))
+                          "channels": report.channels, "damaged_chunks": report.damaged_chunks,
+                          "lost_messages": report.lost_messages, "notes": list(report.notes)}, indent=1))
     else:
         print(report)
     return 0

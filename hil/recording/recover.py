@@ -25,6 +25,8 @@ class RecoveryReport:
     chunks: int
     bytes_lost: int
     channels: int
+    damaged_chunks: int = 0
+    lost_messages: int = 0  # messages of the damaged chunks (those with a message index)
     notes: list[str] = field(default_factory=list)
 
     def __str__(self) -> str:
@@ -32,6 +34,7 @@ class RecoveryReport:
         return (
             f"{self.src} ({state}) -> {self.dst}: kept {self.messages} messages in "
             f"{self.chunks} chunks on {self.channels} channels, lost {self.bytes_lost} bytes"
+            + (f" ({self.damaged_chunks} damaged chunks skipped)" if self.damaged_chunks else "")
         )
 
 
@@ -110,6 +113,8 @@ def recover(
         report.chunks = writer.stats.chunks
         report.notes += [d.note for d in rec.damaged_chunks if d.note not in report.notes]
         report.bytes_lost += rec.damaged_bytes
+        report.damaged_chunks = len(rec.damaged_chunks)
+        report.lost_messages = rec.lost_messages
         if rec.truncated:
             report.notes.append(
                 f"kept {n} messages of {rec.chunk_count} complete chunks; "

@@ -76,6 +76,8 @@ services:
       - "seed=${HIL_SEED:-}"
       - --set
       - "${HIL_SET:-}"
+      - --rate
+      - ${HIL_RATE-500}
       - --t0-ns
       - "{t0_ns}"
       - --connect
@@ -102,6 +104,8 @@ services:
       - "seed=${HIL_SEED:-}"
       - --set
       - "${HIL_SET:-}"
+      - --rate
+      - ${HIL_RATE-500}
       - --t0-ns
       - "{t0_ns}"
       - --connect

@@ -9,8 +9,10 @@
 #
 #   HIL_SCENARIO   scenarios/paper_case2.yaml    scenario file (a path inside /app = this repo)
 #   HIL_DURATION   (the scenario's)              run time in seconds
-#   HIL_RATE       500                           loop rate of both nodes in Hz (what the stack
-#                                                holds on 2-3 CPUs; HIL_RATE= for the scenario's)
+#   HIL_RATE       500                           loop rate of both nodes and both drivers in Hz
+#                                                (what the stack holds on 2-3 fast CPUs; 250 on
+#                                                slow ones, see BENCHMARKS.md; HIL_RATE= for the
+#                                                scenario's, the drivers then at their sensor's)
 #   HIL_FORWARD    (the scenario's)              master-to-slave network profile (lan, a file)
 #   HIL_BACKWARD   (the scenario's)              slave-to-master network profile
 #   HIL_SEED       (the scenario's)              seed of the profiles' random draws
@@ -186,6 +188,8 @@ services:
       - seed=${HIL_SEED:-}
       - --set
       - ${HIL_SET:-}
+      - --rate
+      - ${HIL_RATE-500}
       - --t0-ns
       - "{t0_ns}"
       - --connect
@@ -220,6 +224,8 @@ services:
       - seed=${HIL_SEED:-}
       - --set
       - ${HIL_SET:-}
+      - --rate
+      - ${HIL_RATE-500}
       - --t0-ns
       - "{t0_ns}"
       - --connect

@@ -132,14 +132,40 @@ def default_can() -> dict[str, str]:
 
 
 HOST_RATE_LIMIT = {2: 500.0, 3: 500.0}  # CPUs -> highest loop rate the whole stack holds (BENCHMARKS.md)
+SLOW_PYTHON_NS = 200.0  # hil.rt.python_speed_ns above which those hosts hold only half that rate
 
 
-def host_rate(scenario_rate: float, requested: float | None) -> float:
-    """The loop rate to run at: ``requested`` if given, else the scenario's capped for this host.
+def host_rate_limit(cpus: int | None = None, speed_ns: float | None = None) -> tuple[float | None, str]:
+    """Highest loop rate the whole stack holds on this host (None: no limit) and why.
 
     Seven Python processes exchange about 20 000 messages/s at 1 kHz; on a 2-vCPU virtual machine
     that needs about 2.2 CPUs (timer wake-ups, multicast CAN frames and Zenoh puts each cost
-    tens of microseconds there), so the stack falls behind. 500 Hz holds. The cap is announced.
+    tens of microseconds there), so the stack falls behind, and 500 Hz holds. On a host whose
+    interpreter is slower (:func:`hil.rt.python_speed_ns` above ``SLOW_PYTHON_NS``: 265-290 ns on
+    the build machine on a day it ran everything at half its usual speed, which puts its usual
+    speed near 140 ns) 500 Hz needs more than 2 CPUs too: the recorder falls
+    seconds behind, the router blocks on it and every node stalls for up to a second at a time;
+    250 Hz holds.
+    """
+    if cpus is None:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    limit = HOST_RATE_LIMIT.get(cpus, 250.0 if cpus < 2 else None)
+    if limit is None:
+        return None, f"{cpus} CPUs"
+    if speed_ns is None:
+        from hil.rt import python_speed_ns
+
+        speed_ns = python_speed_ns()
+    why = f"{cpus} CPU(s)"
+    if speed_ns > SLOW_PYTHON_NS and limit > 250.0:
+        limit /= 2
+        why += f" and a slow interpreter ({speed_ns:.0f} ns per probe step, above {SLOW_PYTHON_NS:g})"
+    return limit, why
+
+
+def host_rate(scenario_rate: float, requested: float | None, *, quiet: bool = False) -> float:
+    """The loop rate to run at: ``requested`` if given, else the scenario's capped for this host
+    (:func:`host_rate_limit`). The cap is announced on stderr unless ``quiet``.
     """
     if requested is not None:
         if not 10 <= requested <= 20000:
@@ -147,12 +173,12 @@ def host_rate(scenario_rate: float, requested: float | None) -> float:
 
             raise ConfigError(f"expected a rate between 10 and 20000 Hz, found {requested:g}", field="--rate")
         return float(requested)
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    limit = HOST_RATE_LIMIT.get(cpus, 250.0 if cpus < 2 else None)
+    limit, why = host_rate_limit()
     if limit is not None and scenario_rate > limit:
-        print(f"hil run: this host has {cpus} CPU(s); the whole stack holds {limit:g} Hz here, not "
-              f"{scenario_rate:g} Hz (see BENCHMARKS.md): running at {limit:g} Hz. Pass --rate "
-              f"{scenario_rate:g} to insist.", file=sys.stderr)
+        if not quiet:
+            print(f"hil run: this host has {why}; the whole stack holds {limit:g} Hz here, not "
+                  f"{scenario_rate:g} Hz (see BENCHMARKS.md): running at {limit:g} Hz. Pass --rate "
+                  f"{scenario_rate:g} to insist.", file=sys.stderr)
         return limit
     return float(scenario_rate)
 
@@ -176,6 +202,9 @@ def plan(scen: Scenario, *, scenario_arg: str, overrides: list[str], out_dir: Pa
     scen_args = ["--scenario", scenario_arg, *sets]
     v = ["-v"] if verbose else []
     recording = out_dir / "run.mcap"
+    # the drivers integrate and stream force at the loop rate: faster buys the nodes nothing (they
+    # read one reply per tick) and its multicast frames cost every reader on the bus CPU
+    device_rate = ["--rate", f"{scen.spec.rate:g}"]
     procs = [
         ProcessSpec("router", ["hil", "router", "--listen", endpoint, *v], None),
         ProcessSpec("recorder", ["hil", "record", "-o", str(recording), *scen_args, "--can-master", can["master"],
@@ -184,9 +213,9 @@ def plan(scen: Scenario, *, scenario_arg: str, overrides: list[str], out_dir: Pa
         # first started before t0 is fixed (it takes t0 from run/start); a restart gets --t0-ns
         ProcessSpec("relay", ["hil", "relay", *scen_args, "--t0-ns", T0, *z, *v], "relay"),
         ProcessSpec("device-master", ["hil", "device", "--role", "master", "--can", can["master"], *scen_args,
-                                      "--t0-ns", T0, *z, *v], "device-master"),
+                                      *device_rate, "--t0-ns", T0, *z, *v], "device-master"),
         ProcessSpec("device-slave", ["hil", "device", "--role", "slave", "--can", can["slave"], *scen_args,
-                                     "--t0-ns", T0, *z, *v], "device-slave"),
+                                     *device_rate, "--t0-ns", T0, *z, *v], "device-slave"),
         ProcessSpec("slave", ["hil", "slave", *scen_args, "--can", can["slave"], *z, *v], "slave"),
         ProcessSpec("master", ["hil", "master", *scen_args, "--can", can["master"], *z, *v], "master"),
     ]

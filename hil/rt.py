@@ -176,3 +176,29 @@ class RateLoop:
             rx=rx,
             device=device,
         )
+
+
+class _ProbeState:
+    __slots__ = ("x", "v")
+
+
+def python_speed_ns(iterations: int = 20_000, repeat: int = 5) -> float:
+    """Nanoseconds per iteration of a small interpreted loop (attribute and float arithmetic),
+    the best of ``repeat`` runs (about 50 ms in all on a slow host).
+
+    The stack's per-tick cost is interpreted Python and syscalls; this is the part that differs
+    most between hosts with the same CPU count (the build machine measured 265-290 ns on a day
+    when it ran the simulator benchmark at half its usual speed, see BENCHMARKS.md).
+    """
+    best = float("inf")
+    for _ in range(repeat):
+        s = _ProbeState()
+        s.x = s.v = 0.0
+        acc = 0.0
+        start = time.perf_counter_ns()
+        for _ in range(iterations):
+            s.v += 0.001 * (1.0 - s.x) - 0.0001 * s.v
+            s.x += 0.001 * s.v
+            acc += abs(s.x)
+        best = min(best, time.perf_counter_ns() - start)
+    return best / iterations

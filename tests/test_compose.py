@@ -380,10 +380,12 @@ def test_dockerfile_builds_the_package_for_an_unprivileged_user():
 )
 def test_compose_stack_runs_and_records(tmp_path):
     from hil.analysis.recorded import summary_from_recording
+    from hil.launcher import host_rate
     from hil.recording import open_recording
 
     runs, state = tmp_path / "runs", tmp_path / "state"
     duration = 8
+    rate = host_rate(500.0, None, quiet=True)  # the compose default, or what a slow host holds
     cmd = netns.wrap(
         [
             sys.executable,
@@ -397,6 +399,8 @@ def test_compose_stack_runs_and_records(tmp_path):
             "HIL_STARTUP=8",
             "--env",
             "HIL_RECORDING=compose.mcap",
+            "--env",
+            f"HIL_RATE={rate:g}",
             "--bind",
             f"/runs={runs}",
             "--state-dir",
@@ -434,7 +438,7 @@ def test_compose_stack_runs_and_records(tmp_path):
         counts = json.loads(r.metadata()["hil.recorder"]["channels"])
         for topic in NO_GAPS:
             assert counts[topic]["seq_gaps"] == 0, (topic, counts[topic])
-        assert r.count("master/telemetry") > 0.7 * 500 * duration
+        assert r.count("master/telemetry") > 0.7 * rate * duration
     summary = summary_from_recording(rec)
     assert summary["verdict"] == "stable", summary
     assert summary["force_ratio"] == pytest.approx(0.336, rel=0.15)

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from hil import netns
+from hil.launcher import host_rate
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(not netns.available()[0],
@@ -62,7 +63,8 @@ def test_run_records_every_channel_without_gaps(case2_run):
         for d in ("m2s", "s2m"):
             lost = int(np.sum(ev["dropped"][ev["direction"] == d]))
             assert counts[f"link/{d}/rx"]["missing"] <= lost  # the profile drops nothing: no gaps at all
-        assert rec.count("master/telemetry") > 10 * 400  # at least the run at the capped 500 Hz
+        rate = host_rate(1000.0, None, quiet=True)  # the cap hil run applied on this host
+        assert rec.count("master/telemetry") > 10 * 0.8 * rate
     for name in ("router", "recorder", "relay", "device-master", "device-slave", "master", "slave"):
         assert (out / "logs" / f"{name}.log").stat().st_size > 0
     assert (out / "commands.sh").read_text().count("\nhil ") == 7

@@ -28,6 +28,7 @@ import pytest
 
 from hil import netns
 from hil.can.bus import udp_multicast_supported
+from hil.launcher import host_rate
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.netns
@@ -255,7 +256,8 @@ def test_torques_stay_finite_and_within_limits(fuzzed_run):
     with open_recording(out_dir / "run.mcap") as rec:
         u_m = rec.table("master/telemetry", ["u_m"])["u_m"]
         u_s = rec.table("slave/telemetry", ["u_s"])["u_s"]
-        assert u_m.size > 4000 and u_s.size > 4000
+        rate = host_rate(1000.0, None, quiet=True)  # the cap hil run applied on this host
+        assert u_m.size > 0.6 * 12 * rate and u_s.size > 0.6 * 12 * rate
         for u in (u_m, u_s):
             assert np.all(np.isfinite(u)) and np.max(np.abs(u)) <= LIMIT
         for site in ("master", "slave"):

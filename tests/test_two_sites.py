@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.launcher import host_rate
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "deploy" / "netns-two-sites.sh"
 SCENARIO = str(ROOT / "scenarios" / "paper_case2.yaml")
@@ -34,7 +36,8 @@ STARTUP = 8.0
 CAN_M = "udp_multicast:239.74.0.1:43101"
 CAN_S = "udp_multicast:239.74.0.2:43102"
 LOCAL = ["--connect", "tcp/127.0.0.1:7447"]
-SCEN = ["--scenario", SCENARIO, "--set", "rate=500"]
+RATE = host_rate(500.0, None, quiet=True)  # what this host holds (500 Hz, 250 on a slow one)
+SCEN = ["--scenario", SCENARIO, "--set", f"rate={RATE:g}"]
 
 
 def _netns_ok() -> tuple[bool, str]:
@@ -192,6 +195,8 @@ def test_two_sites_across_a_veth_link(sites, tmp_path):
                 "--can",
                 CAN_M,
                 *SCEN,
+                "--rate",
+                f"{RATE:g}",
                 "--t0-ns",
                 str(t0),
                 *LOCAL,
@@ -199,7 +204,8 @@ def test_two_sites_across_a_veth_link(sites, tmp_path):
         )
         s.start(
             "device-slave",
-            ["hil", "device", "--role", "slave", "--can", CAN_S, *SCEN, "--t0-ns", str(t0), *LOCAL],
+            ["hil", "device", "--role", "slave", "--can", CAN_S, *SCEN, "--rate", f"{RATE:g}", "--t0-ns", str(t0),
+             *LOCAL],
         )
         # the conductor sees every process's liveliness token across both routers, then ends the run
         code = conductor.wait(STARTUP + DURATION + 90)
@@ -258,7 +264,7 @@ def test_two_sites_across_a_veth_link(sites, tmp_path):
             assert counts[topic]["seq_gaps"] == 0, (topic, counts[topic])
             assert counts[topic]["missing"] == 0, (topic, counts[topic])
         # the slave's samples crossed the link: its telemetry came at the loop rate
-        assert counts["slave/telemetry"]["messages"] > 0.7 * 500 * DURATION
+        assert counts["slave/telemetry"]["messages"] > 0.7 * RATE * DURATION
         ev = r.table("relay/events", ["direction", "delay_ns"])
         for d, mean_ms in (
             ("m2s", 120.0),

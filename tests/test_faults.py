@@ -7,7 +7,7 @@ behaviour with measured times (``hil.analysis.safety``): the slave holds within 
 (200 ms more); the master fades ``F_r`` to zero within stale timeout + fade time (300 ms); both
 resume when samples return; no process crashes because another died; the recording shows the
 gap. The bounds allow 40 ms of scheduling slack on a loaded 2-core machine (the loops run at
-500 Hz here, see BENCHMARKS.md).
+500 Hz here, 250 Hz on a slow day, see BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -22,12 +22,14 @@ import numpy as np
 import pytest
 
 from hil import netns
+from hil.launcher import host_rate
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(not netns.available()[0],
                                 reason=f"no private network namespace: {netns.available()[1]}")
 
 SLACK = 0.04
+RATE = host_rate(1000.0, None, quiet=True)  # the loop rate hil run holds here (500 Hz, 250 on a slow host)
 STALE, STOP, RAMP, FADE = 0.1, 0.5, 0.2, 0.2
 
 
@@ -88,7 +90,7 @@ def test_relay_killed_and_restarted(tmp_path):
     assert_slave_fail_safe(slave[0])
     assert_master_fades(master[0])
     # the recording shows the gap: sequence gaps on the received links
-    assert counts["link/m2s/rx"]["missing"] > 500 and counts["link/s2m/rx"]["missing"] > 500
+    assert counts["link/m2s/rx"]["missing"] > 0.9 * RATE and counts["link/s2m/rx"]["missing"] > 0.9 * RATE
     finite_and_limited(tel, mtel)
 
 
@@ -166,7 +168,7 @@ def test_outage_profile(tmp_path):
         assert 5.0 < o.last_arrival < 5.02 + SLACK, o
     assert_slave_fail_safe(slave[0])
     assert_master_fades(master[0])
-    assert counts["link/m2s/rx"]["missing"] >= 900  # 2 s at 500 Hz, shown as a sequence gap
+    assert counts["link/m2s/rx"]["missing"] >= 0.9 * 2 * RATE  # 2 s of samples, shown as a sequence gap
     finite_and_limited(tel, mtel)
 
 

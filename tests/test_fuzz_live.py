@@ -2,8 +2,9 @@
 
 One script runs inside a private network namespace (``hil.netns.wrap``): it starts
 ``hil run scenarios/paper_case2.yaml --duration 12`` in the background, connects a second Zenoh
-client to the run's router, waits until both nodes are up, and then publishes, at about 1 kHz on
-each of ``<rig>/link/m2s/rx`` and ``<rig>/link/s2m/rx`` for up to 6 s (5000 each), random bytes, NaN and
+client to the run's router, waits until both nodes are up, and then publishes, at twice the loop
+rate (1 kHz at 500 Hz) on each of ``<rig>/link/m2s/rx`` and ``<rig>/link/s2m/rx`` for up to 6 s
+(at most 5000 each), random bytes, NaN and
 infinite values (JSON ``NaN``, ``Infinity``, ``1e999``), wrong schemas, missing and extra
 fields, negative and overflowing sequence numbers, and replays of samples the nodes already
 received. It prints what it sent as one JSON object.
@@ -33,6 +34,7 @@ from hil.launcher import host_rate
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.netns
 LIMIT = 8.0  # N m, both motors (below the drivers' 18 N m, so it is the controllers' limit that binds)
+PACE = 2 * host_rate(1000.0, None, quiet=True)  # garbage per key per second: twice the loop rate
 
 SCRIPT = textwrap.dedent(r"""
     import json, os, random, signal, subprocess, sys, threading, time
@@ -44,7 +46,7 @@ SCRIPT = textwrap.dedent(r"""
         import ctypes
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
-    root, out_dir, limit = sys.argv[1], sys.argv[2], sys.argv[3]
+    root, out_dir, limit, pace = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
     launched = time.monotonic()
     run = subprocess.Popen(
         [sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration", "12", "--out", out_dir,
@@ -144,7 +146,7 @@ SCRIPT = textwrap.dedent(r"""
                 items.append((payload, kind, bad))
             plan[key] = items
         counts = {key: {} for key in seen}
-        burst = 5  # payloads per key per wake-up (5 ms): 1 kHz per key
+        burst = 5  # payloads per key per wake-up: pace per key (5 ms apart at 1 kHz)
         t0 = time.perf_counter()
         k = 0
         while k < planned and time.perf_counter() - t0 < 6.0:
@@ -157,7 +159,7 @@ SCRIPT = textwrap.dedent(r"""
                     result["malformed"][key] = result["malformed"].get(key, 0) + bad
                     result["replayed"][key] = result["replayed"].get(key, 0) + (kind == "replay")
                 k += 1
-            time.sleep(max(0.0, t0 + k * 1e-3 - time.perf_counter()))
+            time.sleep(max(0.0, t0 + k / pace - time.perf_counter()))
         result["fuzz_rate_hz"] = k / (time.perf_counter() - t0)
         result["kinds"] = counts
     finally:
@@ -186,7 +188,7 @@ def fuzzed_run(tmp_path_factory):
     script = tmp / "fuzz_live.py"
     script.write_text(SCRIPT)
     out_dir = tmp / "run"
-    proc = subprocess.run(netns.wrap([sys.executable, str(script), str(ROOT), str(out_dir), str(LIMIT)]),
+    proc = subprocess.run(netns.wrap([sys.executable, str(script), str(ROOT), str(out_dir), str(LIMIT), str(PACE)]),
                           capture_output=True, text=True, timeout=150, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-4000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -202,7 +204,7 @@ def test_the_run_completes_normally(fuzzed_run):
     assert summary["verdict"] == "stable"
     # on a heavily loaded machine the devices may come up so late that little of the run is left
     assert r["nodes_up_after_s"] < 10, r["nodes_up_after_s"]
-    assert r["fuzz_rate_hz"] > 300, r["sched"]  # paced at 1 kHz per key (measured 0.5-0.9 kHz here)
+    assert r["fuzz_rate_hz"] > 0.3 * PACE, r["sched"]  # measured 0.5-0.9 of the pace here
     for key in ("link/m2s/rx", "link/s2m/rx"):
         assert r["kept"][key] > 100
         assert r["sent"][key] > 1500 and r["malformed"][key] > 0.6 * r["sent"][key]

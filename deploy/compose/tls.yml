@@ -127,6 +127,8 @@ services:
       - "seed=${HIL_SEED:-}"
       - --set
       - "${HIL_SET:-}"
+      - --rate
+      - ${HIL_RATE-500}
       - --t0-ns
       - "{t0_ns}"
       - --connect
@@ -159,6 +161,8 @@ services:
       - "seed=${HIL_SEED:-}"
       - --set
       - "${HIL_SET:-}"
+      - --rate
+      - ${HIL_RATE-500}
       - --t0-ns
       - "{t0_ns}"
       - --connect

@@ -137,8 +137,8 @@ class VirtualDevice:
             raise ConfigError(
                 f"expected a rate from 1 to 20000 Hz, found {self.rate:g}", field="--rate"
             )
-        if self.sensor.rate > self.rate * 1.0001:
-            log.warning(
+        if self.sensor.rate > self.rate * 1.0001:  # hil run passes the loop rate: not a fault
+            log.info(
                 "force sensor rate %g Hz is above the device rate %g Hz: it streams at %g Hz",
                 self.sensor.rate,
                 self.rate,

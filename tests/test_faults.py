@@ -124,8 +124,9 @@ def test_slave_device_killed_and_restarted(tmp_path):
     assert 1 <= len(master) <= 2, report["master"]
     r = master[0].reaction
     assert STALE <= r["stale_s"] <= STALE + SLACK and r["faded_s"] <= STALE + FADE + SLACK
-    assert r["resume_s"] <= FADE + SLACK
-    assert master[-1].reaction["resume_s"] <= FADE + SLACK  # back to the full reflected force
+    # with a second stall, it may come while F_r still fades back in (then the first never resumes)
+    assert r["resume_s"] <= FADE + SLACK or (len(master) == 2 and math.isnan(r["resume_s"])), report["master"]
+    assert master[-1].reaction["resume_s"] <= FADE + SLACK, report["master"]  # back to the full reflected force
     assert "re-entering motor mode" in (tmp_path / "d" / "logs" / "slave.log").read_text()
     finite_and_limited(tel, mtel)
 

@@ -445,15 +445,21 @@ def run_device(opts: DeviceOptions, stop: Any) -> int:
             # restarted driver for a moment, which its node takes for a dead driver
             from hil.transport import ZenohNode
 
+            from hil.observe import open_stream
+
             name = f"device-{opts.role}"
             zn = stack.enter_context(ZenohNode(opts.zenoh, name))
-            timing_pub = zn.publisher(f"device/{opts.role}/timing", control=False)
+            # the device's only observations are its timing, once a second: one batch each
+            obs = open_stream(zn, name, interval=0.5)
+            stack.callback(obs.close)
+            topic = f"device/{opts.role}/timing"
 
             def on_ready() -> None:
                 zn.declare_alive(name)
 
             def on_timing(t: LoopTiming) -> None:
-                timing_pub.put(encode(t))
+                obs.message(topic, t.stamp_ns, encode(t))
+                obs.flush(t.stamp_ns, force=True)
 
         bus = stack.enter_context(open_bus(spec))
         dev = VirtualDevice(

@@ -205,13 +205,16 @@ def plan(scen: Scenario, *, scenario_arg: str, overrides: list[str], out_dir: Pa
     # the drivers integrate and stream force at the loop rate: faster buys the nodes nothing (they
     # read one reply per tick) and its multicast frames cost every reader on the bus CPU
     device_rate = ["--rate", f"{scen.spec.rate:g}"]
+    # the oracle estimator reads the relay's events live (two more Zenoh messages per tick)
+    live_events = ["--live-events"] if scen.spec.master.estimator.use == "oracle" else []
     procs = [
         ProcessSpec("router", ["hil", "router", "--listen", endpoint, *v], None),
-        ProcessSpec("recorder", ["hil", "record", "-o", str(recording), *scen_args, "--can-master", can["master"],
-                                 "--can-slave", can["slave"], "--meta", f"duration_s={duration!r}", *z, *v],
-                    "recorder"),
+        # the recorder gets every channel, both sites' CAN buses included, in the processes'
+        # observer batches: it subscribes to no control key and opens no bus
+        ProcessSpec("recorder", ["hil", "record", "-o", str(recording), *scen_args, "--meta",
+                                 f"duration_s={duration!r}", *z, *v], "recorder"),
         # first started before t0 is fixed (it takes t0 from run/start); a restart gets --t0-ns
-        ProcessSpec("relay", ["hil", "relay", *scen_args, "--t0-ns", T0, *z, *v], "relay"),
+        ProcessSpec("relay", ["hil", "relay", *scen_args, "--t0-ns", T0, *live_events, *z, *v], "relay"),
         ProcessSpec("device-master", ["hil", "device", "--role", "master", "--can", can["master"], *scen_args,
                                       *device_rate, "--t0-ns", T0, *z, *v], "device-master"),
         ProcessSpec("device-slave", ["hil", "device", "--role", "slave", "--can", can["slave"], *scen_args,
@@ -353,22 +356,22 @@ class Progress:
         self.last: Any = None
         self.slave: Any = None
         self._printed = 0.0
-        from hil.messages import MasterTelemetry, SlaveTelemetry, decoder
+        from hil.messages import MasterTelemetry, decode_batch, decoder
 
         self._dm = decoder(MasterTelemetry).decode
-        self._ds = decoder(SlaveTelemetry).decode
+        self._batch = decode_batch
         self._n = 0
 
     def on_master(self, _s: str, payload: bytes, _t: int) -> None:
+        """A batch of the master's observer stream: keep its newest telemetry, now and then."""
         self._n += 1
-        if self._n % 50 == 0:
+        if self._n % 10 == 0:
             with contextlib.suppress(Exception):
-                self.last = self._dm(payload)
-
-    def on_slave(self, _s: str, payload: bytes, _t: int) -> None:
-        if self._n % 50 == 0:
-            with contextlib.suppress(Exception):
-                self.slave = self._ds(payload)
+                batch = self._batch(payload)
+                for topic, _log, data in reversed(batch.messages):
+                    if topic == "master/telemetry":
+                        self.last = self._dm(data)
+                        break
 
     def show(self, now_ns: int, final: bool = False) -> None:
         t = (now_ns - self.plan.t0_ns) / 1e9
@@ -418,7 +421,7 @@ def execute(lp: LaunchPlan, stop: StopFlag, *, startup_timeout: float = 60.0, pr
             zn.watch_alive(on_alive)
             prog = Progress(lp) if progress else None
             if prog is not None:
-                zn.subscribe("master/telemetry", prog.on_master)
+                zn.subscribe("observe/master", prog.on_master)
             end = time.monotonic() + startup_timeout
 
             def wait_for(names: set[str]) -> None:

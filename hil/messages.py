@@ -256,12 +256,89 @@ class ForceReading(Message):
     fault: int = 0
 
 
+class ClockOffset(Message):
+    """The recorder's estimate of a producer's clock against its own (``recorder/clock``).
+
+    From a query round trip: ``offset_ns = t_producer - (t_sent + t_received) / 2``, good to
+    ``rtt_ns / 2``; the estimate kept is the one with the shortest round trip of the last few.
+    ``applied`` says whether the recorder moved that producer's log times onto its own clock
+    (it does when the producer runs on another host: ``same_host`` False).
+    """
+
+    KEY: ClassVar[str] = "recorder/clock"
+    stamp_ns: TimeNs
+    producer: str
+    host: str
+    offset_ns: DurationNs
+    rtt_ns: DurationNs
+    same_host: bool
+    applied: bool
+
+
 class RunStart(Message):
     """The launcher's start signal (``run/start``): the scenario clock's zero for this run."""
 
     t0_ns: TimeNs
     duration_s: Finite | None = None
     scenario: str = ""
+
+
+# ---------------------------------------------------------------------------------------------
+# Observer batches (every process -> recorder and live views), see hil.observe
+# ---------------------------------------------------------------------------------------------
+
+OBSERVE_PREFIX = "observe"  # key suffix observe/<producer>
+ProducerName = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
+TopicName = Annotated[str, msgspec.Meta(min_length=1, max_length=128)]
+# (topic, log_time_ns, payload): one observed message, the payload exactly as it would travel alone
+ObservedMessage = tuple[TopicName, TimeNs, bytes]
+# (site, log_time_ns, stamp_ns, arbitration_id, flags, data): one CAN frame seen on a site's bus;
+# flags: FRAME_EXTENDED | FRAME_ERROR | FRAME_REMOTE | FRAME_FD
+ObservedFrame = tuple[Annotated[str, msgspec.Meta(max_length=32)], TimeNs, TimeNs,
+                      Annotated[int, msgspec.Meta(ge=0, le=0x1FFFFFFF)], Annotated[int, msgspec.Meta(ge=0, le=15)],
+                      Annotated[bytes, msgspec.Meta(max_length=64)]]
+FRAME_EXTENDED, FRAME_ERROR, FRAME_REMOTE, FRAME_FD = 1, 2, 4, 8
+
+
+class ObserverBatch(msgspec.Struct, forbid_unknown_fields=True):
+    """What one process observed over the last flush interval (``observe/<producer>``, msgpack).
+
+    Everything that only observers read -- telemetry, timing, relay ground truth, the link
+    payloads as the relay and the receivers saw them, CAN frames -- travels in these batches,
+    a few tens a second, instead of one Zenoh message per sample; the recorder unpacks each
+    message onto its own channel with its own log time. ``seq`` counts the producer's batches
+    from 0; ``totals`` is the producer's cumulative count of messages per topic (frames under
+    ``can/<site>/raw``) including this batch, so a receiver that misses batches knows exactly
+    how many messages of which channel it lost. ``overflow`` counts observations the producer
+    itself discarded because its buffer was full (nobody flushed it).
+    """
+
+    KEY: ClassVar[str] = OBSERVE_PREFIX
+    producer: ProducerName
+    host: Annotated[str, msgspec.Meta(max_length=64)]
+    seq: Seq
+    sent_ns: TimeNs
+    messages: list[ObservedMessage] = []
+    frames: list[ObservedFrame] = []
+    totals: dict[TopicName, Seq] = {}
+    overflow: Seq = 0
+
+
+_batch_encoder = msgspec.msgpack.Encoder()
+_batch_decoder = msgspec.msgpack.Decoder(ObserverBatch)
+
+
+def encode_batch(batch: ObserverBatch) -> bytes:
+    """Encode an observer batch (msgpack: its payloads are bytes, not text)."""
+    return _batch_encoder.encode(batch)
+
+
+def decode_batch(data: bytes | bytearray | memoryview) -> ObserverBatch:
+    """Decode and validate an observer batch; any problem raises :class:`DecodeError`."""
+    try:
+        return _batch_decoder.decode(data)
+    except (msgspec.ValidationError, msgspec.DecodeError) as exc:
+        raise DecodeError(f"ObserverBatch: {exc}") from None
 
 
 # key suffix (under the rig prefix) -> message type; one schema per key
@@ -287,6 +364,7 @@ CHANNELS: dict[str, type[Message]] = {
     "can/slave/motor_reply": MotorReply,
     "can/master/force": ForceReading,
     "can/slave/force": ForceReading,
+    "recorder/clock": ClockOffset,
 }
 
 DEFAULT_PREFIX = "hil/default"

@@ -1,10 +1,15 @@
 """The master and slave nodes: thin real-time shells around the sites of :mod:`hil.control.site`.
 
 Each tick of a node's fixed-rate loop reads the newest reply and force reading of its CAN device,
-steps its site (the same object the reference simulator steps), commands the motor torque,
-publishes its sample to the other site through the relay, and publishes its telemetry. Samples
-from the other site arrive on Zenoh's thread and go into the site's newest-sample-wins receiver;
-a payload that fails validation is counted and dropped with a rate-limited log line.
+steps its site (the same object the reference simulator steps), commands the motor torque and
+publishes its sample to the other site through the relay. Samples from the other site arrive on
+Zenoh's thread and go into the site's newest-sample-wins receiver; a payload that fails
+validation is counted and dropped with a rate-limited log line.
+
+Everything else the node produces -- its telemetry every tick, its loop timing, the link samples
+it received (as received, malformed ones too) and every frame on its site's CAN bus -- goes into
+its :class:`~hil.observe.ObserverStream`, which puts one batch every 20 ms right after the
+tick's control sample: one Zenoh wake-up per tick, whatever the observers want.
 """
 
 from __future__ import annotations
@@ -87,6 +92,7 @@ class NodeOptions:
     realtime: bool = True
     cpu: int | None = None
     oracle: bool = False
+    capture_can: bool = True  # the site's CAN frames into the observer stream
 
 
 class Node:
@@ -104,6 +110,9 @@ class Node:
         self.malformed_log = RateLimitedLog(log)
         self.arm = scen.master_arm if self.role == "master" else scen.slave_arm
         self.site = self.build_site()
+        from hil.observe import ObserverStream
+
+        self.observer = ObserverStream(self.role, None)  # run() replaces it with a publishing one
 
     def build_site(self) -> Any:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -115,6 +124,7 @@ class Node:
         return device.motor, device.force_sensor
 
     def on_sample(self, _suffix: str, payload: bytes, recv_ns: int) -> None:
+        self.observer.message(self.rx_suffix, recv_ns, payload)
         try:
             sample = self._decode(payload)
         except Exception as exc:  # msgspec errors: malformed JSON or failed validation
@@ -125,8 +135,9 @@ class Node:
         self.site.receiver.offer(sample, recv_ns)
 
     def run(self, stop: StopFlag) -> int:
-        from hil.can.bus import open_bus
+        from hil.can.bus import echoes_own_frames, open_bus
         from hil.can.client import MotorClient
+        from hil.observe import open_stream
 
         rt_note = tune_process(realtime=self.opts.realtime, cpu=self.opts.cpu)
         motor, force = self.device_specs()
@@ -135,23 +146,31 @@ class Node:
         deadline = None
         if self.opts.duration is not None:
             deadline = time.monotonic() + self.opts.duration
-        with open_bus(self.opts.can) as bus, MotorClient(bus, motor, force) as client, \
-                ZenohNode(self.opts.zenoh, self.role) as zn:
-            tx = zn.publisher(self.tx_suffix, control=True)
-            telemetry = zn.publisher(f"{self.role}/telemetry", control=False)
-            timing = zn.publisher(f"{self.role}/timing", control=False)
-            zn.subscribe(self.rx_suffix, self.on_sample)
-            self.extra_subscriptions(zn)
-            # alive from here, before the handshake: hil run starts the devices only once both
-            # nodes are up (and already real-time), so the devices' loops cannot starve their start
-            zn.declare_alive()
+        with ZenohNode(self.opts.zenoh, self.role) as zn:
+            self.observer = obs = open_stream(zn, self.role)
+            site_name = self.role
+            on_frame = (lambda log_ns, msg: obs.frame(site_name, log_ns, msg)) if self.opts.capture_can else None
+            with open_bus(self.opts.can) as bus, MotorClient(bus, motor, force, on_frame=on_frame,
+                                                             echoes_own=echoes_own_frames(self.opts.can)) as client:
+                return self._run(stop, zn, obs, client, loop, rt_note, deadline)
+
+    def _run(self, stop: StopFlag, zn: ZenohNode, obs: Any, client: Any, loop: RateLoop, rt_note: str,
+             deadline: float | None) -> int:
+        tx = zn.publisher(self.tx_suffix, control=True)
+        zn.subscribe(self.rx_suffix, self.on_sample)
+        self.extra_subscriptions(zn)
+        # alive from here, before the handshake: hil run starts the devices only once both
+        # nodes are up (and already real-time), so the devices' loops cannot starve their start
+        zn.declare_alive()
+        try:
             if not self.handshake(client, stop):
                 return 0
             log.info("%s node running at %g Hz on %s (%s)", self.role, self.rate, self.opts.can, rt_note)
             report_every = max(1, int(round(self.rate)))
             self.watch = DeviceWatch(client, self.role)
-            step = self.make_step(client, tx, telemetry)
+            step = self.make_step(client, tx, obs)
             wall = time.time_ns
+            timing_topic = f"{self.role}/timing"
 
             def device_stats() -> DeviceStats:
                 c = client.counters
@@ -162,7 +181,9 @@ class Node:
             def body(k: int, _deadline: int) -> None:
                 step(wall())
                 if k % report_every == report_every - 1:
-                    timing.put(encode(loop.timing(wall(), self.site.receiver.stats, device_stats())))
+                    now = wall()
+                    obs.message(timing_topic, now, encode(loop.timing(now, self.site.receiver.stats,
+                                                                       device_stats())))
 
             def should_stop() -> bool:
                 return stop.is_set() or (deadline is not None and time.monotonic() >= deadline)
@@ -172,11 +193,15 @@ class Node:
             finally:
                 client.command_torque(0.0)
                 client.exit_motor_mode()
-                timing.put(encode(loop.timing(wall(), self.site.receiver.stats, device_stats())))
+                now = wall()
+                obs.message(timing_topic, now, encode(loop.timing(now, self.site.receiver.stats, device_stats())))
+        finally:
+            obs.close()
         st = self.site.receiver.stats
         log.info("%s node stopped after %d ticks: %d overruns, rx accepted %d, reordered %d, duplicate %d, "
-                 "malformed %d, stale events %d", self.role, loop.ticks, loop.overruns, st.accepted, st.reordered,
-                 st.duplicate, st.malformed, st.stale_events)
+                 "malformed %d, stale events %d; %d observer batches (largest %d bytes)", self.role, loop.ticks,
+                 loop.overruns, st.accepted, st.reordered, st.duplicate, st.malformed, st.stale_events,
+                 obs.batches, obs.largest)
         return 0
 
     def extra_subscriptions(self, zn: ZenohNode) -> None:
@@ -202,7 +227,7 @@ class Node:
                                      f"{wait:.0f} s; is `hil device --role {self.role}` running on that bus?")
         return False
 
-    def make_step(self, client: Any, tx: Any, telemetry: Any):  # pragma: no cover - overridden
+    def make_step(self, client: Any, tx: Any, obs: Any):  # pragma: no cover - overridden
         raise NotImplementedError
 
 
@@ -248,15 +273,16 @@ class MasterNode(Node):
         return assembly.master_site(self.scen)
 
     def extra_subscriptions(self, zn: ZenohNode) -> None:
-        # the relay's ground truth costs 2000 callbacks/s: only when the controller uses it (the
-        # analysis computes the oracle delay from the recorded relay events in any case)
+        # the relay's live events cost 2000 callbacks/s (and the relay needs --live-events): only
+        # when the controller uses them (the analysis computes the oracle delay from the
+        # recorded relay events in any case)
         if self.scen.spec.master.estimator.use == "oracle" or self.opts.oracle:
             zn.subscribe("relay/events", self.truth.on_event)
 
-    def make_step(self, client: Any, tx: Any, telemetry: Any):
+    def make_step(self, client: Any, tx: Any, obs: Any):
         site = self.site
         truth = self.truth
-        put_tx, put_tm = tx.put, telemetry.put
+        put_tx, observe, flush = tx.put, obs.message, obs.flush
         watch = self.watch
 
         def step(now_ns: int) -> None:
@@ -271,7 +297,8 @@ class MasterNode(Node):
             client.command_torque(out.u_m)
             if not watch.lost:  # a silent driver means stale sensors: let the slave see the link go stale
                 put_tx(encode(out.tx))
-            put_tm(encode(out.telemetry))
+            observe("master/telemetry", now_ns, encode(out.telemetry))
+            flush(now_ns)  # in this wake-up, right after the control sample (when a batch is due)
 
         return step
 
@@ -285,9 +312,9 @@ class SlaveNode(Node):
     def build_site(self):
         return assembly.slave_site(self.scen)
 
-    def make_step(self, client: Any, tx: Any, telemetry: Any):
+    def make_step(self, client: Any, tx: Any, obs: Any):
         site = self.site
-        put_tx, put_tm = tx.put, telemetry.put
+        put_tx, observe, flush = tx.put, obs.message, obs.flush
         watch = self.watch
 
         def step(now_ns: int) -> None:
@@ -300,7 +327,8 @@ class SlaveNode(Node):
             client.command_torque(out.u_s)
             if not watch.lost:  # stale F_e: the master must see the link go stale and fade F_r
                 put_tx(encode(out.tx))
-            put_tm(encode(out.telemetry))
+            observe("slave/telemetry", now_ns, encode(out.telemetry))
+            flush(now_ns)
 
         return step
 
@@ -324,8 +352,8 @@ def build_parser(role: str):
     p.add_argument("--cpu", type=int, help="pin the process to this CPU")
     if role == "master":
         p.add_argument("--oracle", action="store_true",
-                       help="subscribe to the relay's ground truth for the oracle estimate even when the "
-                            "controller uses another estimator (costs 2000 callbacks/s)")
+                       help="subscribe to the relay's live events (hil relay --live-events) for the oracle "
+                            "estimate even when the controller uses another estimator (costs 2000 callbacks/s)")
     add_zenoh_arguments(p)
     assert isinstance(p, argparse.ArgumentParser)
     return p

@@ -1,12 +1,24 @@
-"""The recorder: every ``<rig>/**`` Zenoh key and both sites' CAN buses into one MCAP file.
+"""The recorder: every process's observer batches (and a few plain keys) into one MCAP file.
 
-Zenoh payloads are written exactly as received, on the channel of their key (topic = key without
-the rig prefix), with ``log_time`` = receive time and ``publish_time`` = the sender's stamp read
-from the payload. A payload that fails validation is still kept, on ``_malformed/<key>`` as raw
-bytes, and counted. Per channel the recorder counts messages and sequence gaps (a jump of the
-``seq`` field by more than one), and stores those counts as the ``hil.recorder`` metadata record
-when it finishes. CAN frames are written raw (``can/<site>/raw``) and decoded
-(``can/<site>/motor_command``, ``motor_reply``, ``force``).
+The processes of the stack send what observers read in :class:`~hil.messages.ObserverBatch`
+es on ``<rig>/observe/<producer>`` (:mod:`hil.observe`): telemetry, timing, the relay's events,
+the link payloads (``link/*/tx`` as the relay received them, ``link/*/rx`` as the receiving
+node did), and each node's CAN bus. The recorder unpacks every message onto the channel of its
+topic with its own ``log_time`` (the producer's clock when it observed it, moved onto the
+recorder's clock for a producer on another host) and ``publish_time`` = the sender's stamp read
+from the payload; Foxglove and ``hil analyze`` see no batching. A payload that fails validation
+is still kept, on ``_malformed/<topic>`` as raw bytes, and counted. CAN frames are written raw
+(``can/<site>/raw``) and decoded (``can/<site>/motor_command``, ``motor_reply``, ``force``).
+
+The recorder is an observer: it never subscribes to a control key, and batches are published
+with congestion control DROP, so a recorder that stalls delays nobody. It recovers the batches it
+missed from the producers' caches; what it cannot recover it counts exactly, per channel, from
+the batches' sequence numbers and running totals (metadata ``hil.recorder``: ``lost_messages``,
+``lost_by_topic``, ``observers``), together with its lag behind the producers. It also estimates
+each producer's clock offset (``recorder/clock``).
+
+Plain keys (``run/**`` by default, ``--key`` for more) are recorded as they arrive, and
+``--can-master``/``--can-slave`` capture a bus directly (for a bus without a hil node on it).
 
 The file is flushed at least every 100 ms (the writer closes its chunk when it is that old and a
 timer thread makes sure it happens when traffic stops), so a SIGKILL loses at most that much;
@@ -17,7 +29,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import threading
 import time
 from collections.abc import Iterable
@@ -26,14 +37,35 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
+import numpy as np
 
-from hil.messages import CHANNELS, CanFrame, ForceReading, MotorCommand, MotorReply, decoder, encode
+from hil.errors import DecodeError
+from hil.messages import (
+    CHANNELS,
+    FRAME_ERROR,
+    FRAME_EXTENDED,
+    FRAME_FD,
+    FRAME_REMOTE,
+    OBSERVE_PREFIX,
+    CanFrame,
+    ClockOffset,
+    ForceReading,
+    MotorCommand,
+    MotorReply,
+    decode_batch,
+    decoder,
+    encode,
+)
+from hil.observe import CLOCK_PREFIX, frame_flags, frame_stamp, host_id
 from hil.provenance import input_attachments, run_metadata
 from hil.transport import StopFlag, ZenohNode, ZenohOptions
 
 log = logging.getLogger(__name__)
 
 META_RECORDER = "hil.recorder"
+PLAIN_KEYS = ("run/**",)
+CLOCK_INTERVAL_S = 2.0
+CLOCK_WINDOW = 8  # estimates kept; the one with the shortest round trip is used
 
 
 @dataclass
@@ -47,14 +79,43 @@ class ChannelCount:
 
 
 @dataclass
+class ProducerState:
+    """What the recorder knows of one producer's batch stream."""
+
+    host: str = ""
+    batches: int = 0
+    missed_batches: int = 0  # sequence numbers never received
+    late_batches: int = 0  # arrived after a later one
+    restarts: int = 0
+    next_seq: int | None = None
+    received: dict[str, int] = field(default_factory=dict)  # per topic, this incarnation
+    totals: dict[str, int] = field(default_factory=dict)  # the producer's own counts, this incarnation
+    lost_before: dict[str, int] = field(default_factory=dict)  # losses of earlier incarnations
+    overflow: int = 0
+    offset_ns: int = 0  # subtracted from its log times (another host only)
+    lags: list[int] = field(default_factory=list)  # recorder receive time - oldest observation, per batch
+
+    def lost(self) -> dict[str, int]:
+        out = dict(self.lost_before)
+        for topic, n in self.totals.items():
+            d = n - self.received.get(topic, 0)
+            if d > 0:
+                out[topic] = out.get(topic, 0) + d
+        return out
+
+
+@dataclass
 class RecorderOptions:
     output: Path
     zenoh: ZenohOptions
-    can: dict[str, str] = field(default_factory=dict)  # site -> INTERFACE:CHANNEL
+    can: dict[str, str] = field(default_factory=dict)  # site -> INTERFACE:CHANNEL, captured directly
     duration: float | None = None
     scenario: Any = None
     metadata: dict[str, str] = field(default_factory=dict)
     flush_interval: float = 0.1
+    keys: list[str] = field(default_factory=lambda: list(PLAIN_KEYS))  # plain keys recorded as they arrive
+    observe: bool = True  # the observer batches
+    clock_interval: float = CLOCK_INTERVAL_S
 
 
 class _Stamp(msgspec.Struct):
@@ -64,7 +125,7 @@ class _Stamp(msgspec.Struct):
 
 
 class Recorder:
-    """Owns the MCAP writer, the Zenoh subscription and the CAN listeners (a context manager)."""
+    """Owns the MCAP writer, the Zenoh subscriptions and any CAN listeners (a context manager)."""
 
     def __init__(self, opts: RecorderOptions):
         from hil.recording import McapWriter
@@ -74,16 +135,23 @@ class Recorder:
         # threaded: compression off the subscriber threads' critical path (bounded worst-case write)
         self.writer = McapWriter(opts.output, flush_interval=opts.flush_interval, thread_safe=True, threaded=True)
         self.counts: dict[str, ChannelCount] = {}
+        self.producers: dict[str, ProducerState] = {}
+        self.malformed_batches = 0
+        self.zenoh_misses = 0
+        self.host = host_id()
         self._channels: dict[str, int] = {}
         self._validators = {suffix: decoder(t) for suffix, t in CHANNELS.items()}
         self._stamp = msgspec.json.Decoder(_Stamp)
         self._lock = threading.Lock()
+        self._batch_lock = threading.Lock()
         self._closed = False
         self._buses: list[Any] = []
         self._notifiers: list[Any] = []
         self._zn: ZenohNode | None = None
-        self._flusher: threading.Thread | None = None
-        self._stop_flusher = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._stop_threads = threading.Event()
+        self._clock: dict[str, list[tuple[int, int]]] = {}  # producer -> [(rtt, offset)]
+        self._can_decoders: dict[str, Any] = {}
         self.started_ns = time.time_ns()
         self._write_provenance()
 
@@ -136,9 +204,10 @@ class Recorder:
         elif last is None or seq > last:
             c.last_seq = seq
 
-    # --- Zenoh ---------------------------------------------------------------------------------
+    # --- messages ------------------------------------------------------------------------------
 
     def on_zenoh(self, suffix: str, payload: bytes, recv_ns: int) -> None:
+        """Record one message of channel ``suffix`` logged at ``recv_ns`` (a plain key or a batch's)."""
         validate = self._validators.get(suffix)
         if validate is not None:
             try:
@@ -165,45 +234,108 @@ class Recorder:
         # MCAP's sequence field is 32 bits; the full seq stays in the payload
         self.writer.write(ch, recv_ns, payload, publish, seq & 0xFFFFFFFF if seq is not None and seq >= 0 else 0)
 
+    # --- observer batches ----------------------------------------------------------------------
+
+    def on_batch(self, suffix: str, payload: bytes, recv_ns: int) -> None:
+        """Unpack one :class:`~hil.messages.ObserverBatch` onto its channels."""
+        try:
+            batch = decode_batch(payload)
+        except DecodeError as exc:
+            self.malformed_batches += 1
+            if self.malformed_batches in (1, 10, 100) or self.malformed_batches % 1000 == 0:
+                log.warning("%s: dropped a malformed observer batch (%d bytes): %s", suffix, len(payload), exc)
+            return
+        with self._batch_lock:  # one batch at a time: the per-producer and per-channel counts
+            self._unpack(batch, recv_ns)
+
+    def _unpack(self, batch: Any, recv_ns: int) -> None:
+        st = self.producers.get(batch.producer)
+        if st is None:
+            st = self.producers[batch.producer] = ProducerState(host=batch.host)
+            log.info("observer batches from %s (host %s)", batch.producer,
+                     "this one" if batch.host == self.host else batch.host)
+        expected = st.next_seq
+        if expected is not None and batch.seq == 0 and expected > 0:
+            # the producer restarted: its sequence and totals begin again
+            st.restarts += 1
+            st.lost_before = st.lost()
+            st.received, st.totals = {}, {}
+            st.next_seq = 1
+        elif expected is not None and batch.seq < expected:
+            st.late_batches += 1
+        else:
+            if expected is not None and batch.seq > expected:
+                st.missed_batches += batch.seq - expected
+            st.next_seq = batch.seq + 1
+        st.batches += 1
+        st.overflow = batch.overflow
+        for topic, n in batch.totals.items():
+            if n > st.totals.get(topic, 0):
+                st.totals[topic] = n
+        off = st.offset_ns
+        received = st.received
+        oldest = recv_ns
+        for topic, log_ns, data in batch.messages:
+            t = log_ns - off
+            if t < oldest:
+                oldest = t
+            received[topic] = received.get(topic, 0) + 1
+            self.on_zenoh(topic, data, t if t > 0 else 0)
+        for site, log_ns, stamp, fid, flags, data in batch.frames:
+            t = log_ns - off
+            if t < oldest:
+                oldest = t
+            topic = f"can/{site}/raw"
+            received[topic] = received.get(topic, 0) + 1
+            self.on_frame(site, t if t > 0 else 0, stamp, fid, flags, data)
+        st.lags.append(recv_ns - oldest)
+
+    def on_miss(self, source: str, n: int) -> None:
+        self.zenoh_misses += n
+        log.warning("observer batches: Zenoh could not recover %d sample(s) of publisher %s", n, source)
+
     # --- CAN -----------------------------------------------------------------------------------
 
     def on_can(self, site: str, frame: Any) -> None:
+        """A python-can frame captured directly on ``site``'s bus (``--can-master``/``--can-slave``)."""
         recv_ns = time.time_ns()
-        ts = getattr(frame, "timestamp", 0.0) or 0.0
-        # the sender's timestamp (udp_multicast carries it) is only trusted when plausible
-        stamp = int(ts * 1e9) if math.isfinite(ts) and 0 < ts * 1e9 < recv_ns + 3_600_000_000_000 else recv_ns
-        raw = CanFrame(stamp_ns=max(0, stamp), arbitration_id=frame.arbitration_id,
-                       is_extended_id=bool(frame.is_extended_id), dlc=frame.dlc, data=bytes(frame.data).hex(),
-                       is_error_frame=bool(frame.is_error_frame))
+        self.on_frame(site, recv_ns, frame_stamp(frame, recv_ns), frame.arbitration_id, frame_flags(frame),
+                      bytes(frame.data))
+
+    def on_frame(self, site: str, log_ns: int, stamp_ns: int, fid: int, flags: int, data: bytes) -> None:
+        """Record one CAN frame raw and, when it is a frame of the MIT protocol, decoded."""
+        error = bool(flags & FRAME_ERROR)
+        raw = CanFrame(stamp_ns=max(0, stamp_ns), arbitration_id=fid, is_extended_id=bool(flags & FRAME_EXTENDED),
+                       dlc=len(data), data=data.hex(), is_error_frame=error)
         topic = f"can/{site}/raw"
         ch = self._channel(topic)
         self._count(topic, None)
-        self.writer.write(ch, recv_ns, encode(raw), raw.stamp_ns)
-        if frame.is_error_frame or frame.is_extended_id or getattr(frame, "is_fd", False) or frame.is_remote_frame:
+        self.writer.write(ch, log_ns, encode(raw), raw.stamp_ns)
+        if flags & (FRAME_ERROR | FRAME_EXTENDED | FRAME_FD | FRAME_REMOTE):
             return  # kept raw; not a frame of the MIT protocol
-        decoded = self.decode_can(site, frame, raw.stamp_ns)
+        decode = self._can_decoders.get(site)
+        if decode is None:
+            if site not in self._can_decoders:
+                self._can_decoders[site] = decode = self._build_can_decoder(site)
+            if decode is None:
+                return
+        decoded = decode(fid, data, raw.stamp_ns)
         if decoded is not None:
             dtopic, msg = decoded
             ch = self._channel(dtopic)
             self._count(dtopic, None)
-            self.writer.write(ch, recv_ns, encode(msg), raw.stamp_ns)
-
-    def decode_can(self, site: str, frame: Any, stamp_ns: int) -> tuple[str, Any] | None:
-        decode = self._can_decoders.get(site)
-        return decode(frame, stamp_ns) if decode is not None else None
+            self.writer.write(ch, log_ns, encode(msg), raw.stamp_ns)
 
     def _build_can_decoder(self, site: str):
         from hil.can import mit
 
         scen = self.opts.scenario
-        if scen is None:
+        if scen is None or site not in ("master", "slave"):
             return None
         arm = scen.master_arm if site == "master" else scen.slave_arm
         motor, force = arm.device.motor, arm.device.force_sensor
 
-        def decode(frame: Any, stamp_ns: int) -> tuple[str, Any] | None:
-            data = bytes(frame.data)
-            fid = frame.arbitration_id
+        def decode(fid: int, data: bytes, stamp_ns: int) -> tuple[str, Any] | None:
             try:
                 if fid == motor.can_id and len(data) == 8:
                     special = mit.special_kind(data)
@@ -228,13 +360,53 @@ class Recorder:
 
         return decode
 
+    # --- clocks --------------------------------------------------------------------------------
+
+    def estimate_clocks(self) -> None:
+        """One round of clock queries to every producer seen so far; records ``recorder/clock``."""
+        zn = self._zn
+        if zn is None:
+            return
+        for name in list(self.producers):
+            t1 = time.time_ns()
+            try:
+                replies = zn.query(f"{CLOCK_PREFIX}/{name}", timeout=0.5)
+            except Exception:
+                log.debug("clock query to %s failed", name, exc_info=True)
+                continue
+            t3 = time.time_ns()
+            for _key, payload in replies[:1]:
+                try:
+                    their = int(json.loads(payload)["now_ns"])
+                except (ValueError, KeyError, TypeError):
+                    continue
+                window = self._clock.setdefault(name, [])
+                window.append((t3 - t1, their - (t1 + t3) // 2))
+                del window[:-CLOCK_WINDOW]
+                rtt, offset = min(window)
+                st = self.producers[name]
+                same = st.host == self.host
+                if not same:
+                    st.offset_ns = offset
+                msg = ClockOffset(stamp_ns=t3, producer=name, host=st.host, offset_ns=offset, rtt_ns=rtt,
+                                  same_host=same, applied=not same)
+                self.writer.write(self._channel(ClockOffset.KEY), t3, encode(msg), t3)
+                self._count(ClockOffset.KEY, None)
+
+    def _clock_loop(self) -> None:
+        while not self._stop_threads.wait(self.opts.clock_interval):
+            try:
+                self.estimate_clocks()
+            except Exception:
+                log.exception("clock estimation failed")
+
     # --- lifecycle -----------------------------------------------------------------------------
 
     def start(self) -> None:
         from hil.can.bus import open_bus
 
-        self._can_decoders = {site: self._build_can_decoder(site) for site in self.opts.can}
         for site, spec in self.opts.can.items():
+            self._can_decoders[site] = self._build_can_decoder(site)
             bus = open_bus(spec).__enter__()
             self._buses.append(bus)
             import can
@@ -242,20 +414,53 @@ class Recorder:
             listener = _CanListener(self, site)
             self._notifiers.append(can.Notifier(bus, [listener], timeout=0.1))
         self._zn = ZenohNode(self.opts.zenoh, "recorder")
-        self._zn.subscribe("**", self.on_zenoh)
-        self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
-        self._flusher.start()
+        if self.opts.observe:
+            self._zn.batch_subscriber(f"{OBSERVE_PREFIX}/*", self.on_batch, self.on_miss)
+        for key in self.opts.keys:
+            self._zn.subscribe(key, self.on_zenoh)
+        for target, name in ((self._flush_loop, "mcap-flush"), (self._clock_loop, "clock")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
         self._zn.declare_alive()
-        log.info("recording %s/** and CAN %s to %s", self.opts.zenoh.rig, self.opts.can or "none", self.opts.output)
+        log.info("recording %s/%s/* and %s, CAN %s, to %s", self.opts.zenoh.rig, OBSERVE_PREFIX,
+                 ", ".join(self.opts.keys) or "no plain keys", self.opts.can or "via the nodes", self.opts.output)
 
     def _flush_loop(self) -> None:
         interval = self.opts.flush_interval / 2
-        while not self._stop_flusher.wait(interval):
+        while not self._stop_threads.wait(interval):
             try:
                 self.writer.flush_if_due()
             except Exception:
                 log.exception("flush failed")
                 return
+
+    def observer_summary(self) -> dict[str, Any]:
+        """Loss and lag per producer and in total (what the metadata record stores)."""
+        producers = {}
+        lost_by_topic: dict[str, int] = {}
+        lags: list[int] = []
+        for name, st in sorted(self.producers.items()):
+            lost = st.lost()
+            for topic, n in lost.items():
+                lost_by_topic[topic] = lost_by_topic.get(topic, 0) + n
+            lags.extend(st.lags)
+            lag = np.asarray(st.lags, dtype=float) if st.lags else np.zeros(1)
+            producers[name] = {
+                "host": st.host, "same_host": st.host == self.host, "batches": st.batches,
+                "missed_batches": st.missed_batches, "late_batches": st.late_batches, "restarts": st.restarts,
+                "lost_messages": sum(lost.values()), "lost_by_topic": lost, "overflow": st.overflow,
+                "lag_p50_ns": float(np.percentile(lag, 50)), "lag_p99_ns": float(np.percentile(lag, 99)),
+                "lag_max_ns": float(lag.max()), "clock_offset_ns": (min(self._clock[name])[1]
+                                                                    if self._clock.get(name) else None),
+                "clock_rtt_ns": min(self._clock[name])[0] if self._clock.get(name) else None,
+            }
+        lag = np.asarray(lags, dtype=float) if lags else np.zeros(1)
+        overflow = sum(st.overflow for st in self.producers.values())
+        return {"producers": producers, "lost_messages": sum(lost_by_topic.values()) + overflow,
+                "lost_by_topic": lost_by_topic, "overflow": overflow, "malformed_batches": self.malformed_batches,
+                "zenoh_misses": self.zenoh_misses, "lag_p50_ns": float(np.percentile(lag, 50)),
+                "lag_p99_ns": float(np.percentile(lag, 99)), "lag_max_ns": float(lag.max())}
 
     def close(self) -> None:
         if self._closed:
@@ -270,16 +475,24 @@ class Recorder:
                 bus.shutdown()
             except Exception:
                 log.debug("bus shutdown failed", exc_info=True)
-        self._stop_flusher.set()
-        if self._flusher is not None:
-            self._flusher.join(timeout=2)
+        self._stop_threads.set()
+        for t in self._threads:
+            t.join(timeout=2)
         summary = {topic: {"messages": c.messages, "malformed": c.malformed, "seq_gaps": c.seq_gaps,
                            "missing": c.missing, "restarts": c.restarts} for topic, c in sorted(self.counts.items())}
-        self.writer.add_metadata(META_RECORDER, {"channels": json.dumps(summary),
-                                                 "recorder_stop_ns": str(time.time_ns())})
+        obs = self.observer_summary()
+        self.writer.add_metadata(META_RECORDER, {
+            "channels": json.dumps(summary), "recorder_stop_ns": str(time.time_ns()),
+            "observers": json.dumps(obs["producers"]), "lost_messages": str(obs["lost_messages"]),
+            "lost_by_topic": json.dumps(obs["lost_by_topic"]), "lag_p50_ns": f"{obs['lag_p50_ns']:.0f}",
+            "lag_p99_ns": f"{obs['lag_p99_ns']:.0f}", "lag_max_ns": f"{obs['lag_max_ns']:.0f}",
+            "malformed_batches": str(obs["malformed_batches"]), "zenoh_misses": str(obs["zenoh_misses"])})
         self.writer.finish()
         total = sum(c.messages for c in self.counts.values())
-        log.info("recorder finished %s: %d messages on %d channels", self.opts.output, total, len(self.counts))
+        log.info("recorder finished %s: %d messages on %d channels; lost %d%s; lag p50 %.1f ms, p99 %.1f ms",
+                 self.opts.output, total, len(self.counts), obs["lost_messages"],
+                 f" {obs['lost_by_topic']}" if obs["lost_messages"] else "", obs["lag_p50_ns"] / 1e6,
+                 obs["lag_p99_ns"] / 1e6)
 
     def __enter__(self) -> Recorder:
         self.start()
@@ -312,13 +525,16 @@ class _CanListener:
         self.on_message_received(msg)
 
 
-def record(opts: RecorderOptions, stop: StopFlag, *, realtime: bool = True) -> int:
+def record(opts: RecorderOptions, stop: StopFlag, *, realtime: bool = False) -> int:
+    """Record until ``stop`` (or ``opts.duration``).
+
+    The recorder runs with the normal scheduler by default: it is an observer, and nothing waits
+    for it (its batches are sent with congestion control DROP and recovered from the producers'
+    caches), so it must never take CPU from the SCHED_FIFO control loops.
+    """
     from hil.rt import tune_process
 
-    # a recorder that falls behind back-pressures the router (control data is sent with
-    # congestion control BLOCK), so it gets the same real-time class as the control loops,
-    # below their priority
-    note = tune_process(realtime=realtime, priority=40)
+    note = tune_process(realtime=realtime, priority=10)
     log.info("recorder: %s", note)
     deadline = time.monotonic() + opts.duration if opts.duration is not None else None
     with Recorder(opts):

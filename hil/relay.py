@@ -207,8 +207,8 @@ class Relay:
     publish
         ``publish(direction, payload)``: send a copy on the direction's ``rx`` key.
     emit
-        ``emit(encoded_event)``: publish one encoded :class:`~hil.messages.RelayEvent`;
-        ``None`` publishes no events.
+        ``emit(encoded_event)``: publish one encoded :class:`~hil.messages.RelayEvent` on its
+        own (live events, for the ``oracle`` estimator); ``None``: events go to the observer only.
     spin_ns
         Busy-wait window before a due time.
     late_ns
@@ -217,6 +217,10 @@ class Relay:
         Seed of the bit positions chosen for corrupted copies.
     clock
         Wall clock in ns (``time.time_ns``), the clock of ``t_in``/``t_out``.
+    observer
+        A :class:`hil.observe.ObserverStream`: every received ``link/*/tx`` payload (logged at
+        ``t_in``) and every event (logged at ``t_out``, or ``t_in`` when dropped) is appended to
+        it, and it is flushed right after a copy is sent, in the same wake-up.
     """
 
     def __init__(
@@ -231,7 +235,9 @@ class Relay:
         corrupt_seed: int = 0,
         clock: Callable[[], int] = time.time_ns,
         realtime_note: str = "none",
+        observer: Any = None,
     ):
+        self.observer = observer
         self.dirs = (
             Direction("m2s", forward, corrupt_seed),
             Direction("s2m", backward, corrupt_seed + 1),
@@ -287,6 +293,9 @@ class Relay:
             d.received += 1
             d.win_received += 1
             fate = d.sampler.send(t_in, len(payload))
+        obs = self.observer
+        if obs is not None:
+            obs.message(d.tx, t_in, payload)
         if fate.dropped:
             d.dropped += 1
             seq, _ = self._parse(d, payload)
@@ -343,6 +352,8 @@ class Relay:
             for ev in events:
                 ev.seq = seq
             self._emit_now(events)
+            if obs is not None:
+                obs.flush(events[-1].t_out_ns)
 
     def _parse(self, d: Direction, payload: bytes) -> tuple[int, bool]:
         """``(seq, True)`` for a valid message, ``(0, False)`` (counted, logged) otherwise."""
@@ -392,12 +403,17 @@ class Relay:
         )
 
     def _emit_now(self, events: Any) -> None:
-        if self._emit is None:
+        obs, emit = self.observer, self._emit
+        if obs is None and emit is None:
             return
         with self._emit_lock:
             for ev in events:
                 try:
-                    self._emit(encode(ev))
+                    data = encode(ev)
+                    if obs is not None:
+                        obs.message(RelayEvent.KEY, ev.t_out_ns if ev.t_out_ns is not None else ev.t_in_ns, data)
+                    if emit is not None:
+                        emit(data)
                     self.events_published += 1
                 except Exception:
                     self.emit_failures += 1
@@ -416,6 +432,7 @@ class Relay:
         slot = spin + EVENT_SLOT_NS
         sleep = time.sleep
         pending = self._pending
+        obs = self.observer
         while True:
             item = None
             with cond:
@@ -439,7 +456,14 @@ class Relay:
                     continue
                 while clock() < due:
                     pass
-                pending.append(self._send(item))
+                ev = self._send(item)
+                pending.append(ev)
+                if obs is not None and obs.due(ev.t_out_ns):
+                    # the batch leaves in this wake-up, right after the copy, with every
+                    # event still pending
+                    self._emit_now(list(pending))
+                    pending.clear()
+                    obs.flush(ev.t_out_ns)
                 continue
             # nothing due within the spin window: publish one event if there is time for it
             if pending and (nxt is None or nxt - now > slot or len(pending) > EVENT_MAX_PENDING):
@@ -616,6 +640,7 @@ def run_relay(
     *,
     stop: Any,
     events: bool = True,
+    live_events: bool = False,
     spin_ns: int = SPIN_NS,
     late_ns: int = LATE_NS,
     stats_interval: float = 1.0,
@@ -626,19 +651,24 @@ def run_relay(
 ) -> dict[str, Any]:
     """Run a relay on ``node`` (a :class:`~hil.transport.ZenohNode`) until ``stop`` is set.
 
-    Declares the rx publishers, the event and timing publishers, the tx subscribers and the
-    liveliness token ``relay``; publishes timing every ``stats_interval`` s; returns the
-    summary. The profiles' time zero is ``t0_ns`` when given, else the ``t0_ns`` of the first
-    ``run/start`` the launcher or conductor publishes, else the first packet's arrival.
+    Declares the rx publishers, the observer stream ``observe/relay`` (received payloads,
+    events, timing; ``events=False`` leaves the events out), the tx subscribers and the
+    liveliness token ``relay``; with ``live_events`` every event is also published on its own on
+    ``relay/events`` (for the ``oracle`` estimator: two Zenoh messages per tick). Timing goes
+    out every ``stats_interval`` s; returns the summary. The profiles' time zero is ``t0_ns``
+    when given, else the ``t0_ns`` of the first ``run/start`` the launcher or conductor
+    publishes, else the first packet's arrival.
     """
+    from hil.observe import open_stream
+
     pubs = {name: node.publisher(f"link/{name}/rx", control=True) for name in DIRECTIONS}
     pub_m2s, pub_s2m = pubs["m2s"].put, pubs["s2m"].put
 
     def publish(direction: str, payload: bytes) -> None:
         (pub_m2s if direction == "m2s" else pub_s2m)(payload)
 
-    emit = node.publisher(RelayEvent.KEY, control=False).put if events else None
-    timing_pub = node.publisher("relay/timing", control=False)
+    emit = node.publisher(RelayEvent.KEY, control=False).put if live_events else None
+    obs = open_stream(node, "relay")
     relay = Relay(
         forward,
         backward,
@@ -648,7 +678,10 @@ def run_relay(
         late_ns=late_ns,
         corrupt_seed=corrupt_seed,
         realtime_note=realtime_note,
+        observer=obs,
     )
+    if not events:
+        relay._emit_now = lambda _events: None  # measurement only: no ground truth at all
     if t0_ns is not None:
         relay.set_t0(t0_ns)
     else:
@@ -690,14 +723,17 @@ def run_relay(
     try:
         while not stop.wait(stats_interval):
             for t in relay.timing():
-                try:
-                    timing_pub.put(encode(t))
-                except Exception:
-                    log.debug("publishing relay timing failed", exc_info=True)
+                obs.message("relay/timing", t.stamp_ns, encode(t))
+            if not relay.queued:  # no traffic to ride with: a batch from here (once a second)
+                obs.flush()
     finally:
         relay.stop()
+        for t in relay.timing():
+            obs.message("relay/timing", t.stamp_ns, encode(t))
+        obs.close()
     summary = relay.summary()
     summary["discarded_at_exit"] = relay.discarded
     summary["timer_slack"] = relay.timer_slack
     summary["t0_ns"] = relay.t0_ns
+    summary["observer_batches"] = obs.batches
     return summary

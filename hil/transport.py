@@ -159,6 +159,86 @@ class ZenohNode:
         self._declared.append(pub)
         return pub
 
+    def batch_publisher(self, suffix: str, *, cache_samples: int) -> Any:
+        """An observer-batch publisher on ``<rig>/<suffix>`` that can never delay a control sample.
+
+        Congestion control DROP at the lowest data priority, so a stalled receiver never
+        back-pressures the router or this process; a Zenoh advanced publisher that keeps the last
+        ``cache_samples`` batches and sends miss-detection heartbeats, so a receiver that fell
+        behind recovers what it missed from the cache (:meth:`batch_subscriber`).
+        """
+        import zenoh.ext as zext
+
+        z = self._zenoh
+        pub = zext.declare_advanced_publisher(
+            self.session,
+            self.key(suffix),
+            congestion_control=z.CongestionControl.DROP,
+            priority=z.Priority.DATA_LOW,
+            express=False,
+            cache=zext.CacheConfig(max_samples=cache_samples,
+                                   replies_config=zext.RepliesConfig(congestion_control=z.CongestionControl.DROP,
+                                                                     priority=z.Priority.DATA_LOW)),
+            sample_miss_detection=zext.MissDetectionConfig(heartbeat=0.5),
+        )
+        self._declared.append(pub)
+        return pub
+
+    def batch_subscriber(self, suffix: str, callback: Callable[[str, bytes, int], None],
+                         on_miss: Callable[[str, int], None] | None = None) -> Any:
+        """Subscribe to batches on ``<rig>/<suffix>`` with recovery from the publishers' caches.
+
+        ``callback(suffix, payload, recv_ns)`` as for :meth:`subscribe`; ``on_miss(source, n)``
+        when Zenoh gives up on ``n`` samples of a publisher (``source`` its id).
+        """
+        import zenoh.ext as zext
+
+        prefix_len = len(self.prefix) + 1
+        now = time.time_ns
+
+        def on_sample(sample: Any) -> None:
+            recv = now()
+            try:
+                callback(str(sample.key_expr)[prefix_len:], sample.payload.to_bytes(), recv)
+            except Exception:
+                log.exception("batch subscriber callback for %s failed", suffix)
+
+        sub = zext.declare_advanced_subscriber(self.session, self.key(suffix), on_sample,
+                                               recovery=zext.RecoveryConfig(heartbeat=True))
+        if on_miss is not None:
+            def miss(m: Any) -> None:
+                try:
+                    on_miss(str(m.source), int(m.nb))
+                except Exception:
+                    log.exception("miss listener failed")
+
+            self._declared.append(sub.sample_miss_listener(miss))
+        self._declared.append(sub)
+        return sub
+
+    def queryable(self, suffix: str, reply: Callable[[], bytes]) -> Any:
+        """Answer every query on ``<rig>/<suffix>`` with ``reply()``."""
+        key = self.key(suffix)
+
+        def on_query(query: Any) -> None:
+            try:
+                query.reply(key, reply())
+            except Exception:
+                log.debug("query reply on %s failed", key, exc_info=True)
+
+        q = self.session.declare_queryable(key, on_query)
+        self._declared.append(q)
+        return q
+
+    def query(self, suffix: str, timeout: float = 1.0) -> list[tuple[str, bytes]]:
+        """``(suffix, payload)`` of every reply to a query on ``<rig>/<suffix>``."""
+        prefix_len = len(self.prefix) + 1
+        out = []
+        for r in self.session.get(self.key(suffix), timeout=timeout):
+            if r.ok is not None:
+                out.append((str(r.ok.key_expr)[prefix_len:], r.ok.payload.to_bytes()))
+        return out
+
     def subscribe(self, suffix: str, callback: Callback) -> Any:
         """Subscribe to ``<rig>/<suffix>`` (wildcards allowed); ``callback(suffix, payload, recv_ns)``.
 

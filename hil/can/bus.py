@@ -166,6 +166,16 @@ def default_can_specs() -> dict[str, str]:
     return {s: "udp_multicast:{}:{}".format(*MULTICAST_GROUPS[s]) for s in SITES}
 
 
+# python-can interfaces whose bus hands a sender its own frames back (multicast loopback): a
+# capture on such a bus sees every frame on receive
+ECHOES_OWN_FRAMES = {"udp_multicast"}
+
+
+def echoes_own_frames(spec: str | CanSpec) -> bool:
+    """True when a bus of ``spec`` delivers the frames a process sends to its own reader."""
+    return parse_can_spec(spec).interface in ECHOES_OWN_FRAMES
+
+
 def bus_closed(bus: Any, exc: BaseException | None = None) -> bool:
     """True when ``bus`` has been shut down (a reader thread should end, not retry)."""
     if getattr(bus, "_is_shutdown", False):

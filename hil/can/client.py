@@ -55,9 +55,17 @@ class MotorClient:
         :class:`hil.models.devices.MotorSpec` and :class:`~hil.models.devices.ForceSensorSpec`.
     start
         Start the reader thread now (otherwise call :meth:`start`, or feed :meth:`handle`).
+    on_frame
+        ``on_frame(log_ns, msg)`` for every frame on the bus: each one received, and each one
+        this client sends unless the bus hands a sender's own frames back (``echoes_own``):
+        the site's bus as a capture sees it, for the node's observer stream.
+    echoes_own
+        True when the bus delivers this client's own frames to its reader (python-can's
+        ``udp_multicast`` does; SocketCAN and ``virtual`` do not by default).
     """
 
-    def __init__(self, bus: Any, motor: Any, force: Any, *, start: bool = True):
+    def __init__(self, bus: Any, motor: Any, force: Any, *, start: bool = True,
+                 on_frame: Any = None, echoes_own: bool = False):
         import can
 
         self.bus = bus
@@ -78,6 +86,8 @@ class MotorClient:
         self.error_frames = 0
         self.send_errors = 0
         self.last_send_ns = 0
+        self._on_frame = on_frame
+        self._capture_sends = on_frame is not None and not echoes_own
         self._send_lock = threading.Lock()
         self._cond = threading.Condition()
         self._waiting = 0
@@ -132,6 +142,8 @@ class MotorClient:
     def handle(self, msg: Any) -> None:
         """Decode one received frame (the reader thread calls this)."""
         self.frames += 1
+        if self._on_frame is not None:
+            self._on_frame(time.time_ns(), msg)
         if msg.is_error_frame:
             self.error_frames += 1
             return
@@ -222,8 +234,10 @@ class MotorClient:
         msg = self._message(arbitration_id=self.motor.can_id, data=data, is_extended_id=False)
         try:
             with self._send_lock:
-                self.last_send_ns = time.time_ns()
+                self.last_send_ns = now = time.time_ns()
                 self.bus.send(msg)
+            if self._capture_sends:
+                self._on_frame(now, msg)
         except (self._can_error, OSError) as exc:
             self.send_errors += 1
             log.debug("send failed: %s", exc)

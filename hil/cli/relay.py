@@ -82,7 +82,14 @@ def build() -> argparse.ArgumentParser:
     t.add_argument(
         "--no-events",
         action="store_true",
-        help="do not publish relay/events (measurement only: the recorder needs them)",
+        help="record no relay events (measurement only: the recorder and the analysis need them)",
+    )
+    t.add_argument(
+        "--live-events",
+        action="store_true",
+        help="also publish every event on its own on relay/events, for a master whose estimator is "
+        "the oracle (two Zenoh messages per tick; the recorder gets the events in the relay's "
+        "observer batches either way)",
     )
     t.add_argument("--no-realtime", action="store_true", help="do not try SCHED_FIFO")
     t.add_argument(
@@ -152,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
             backward,
             stop=stop,
             events=not args.no_events,
+            live_events=args.live_events,
             spin_ns=spin_ns,
             late_ns=late_ns,
             stats_interval=interval,

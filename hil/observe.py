@@ -1,0 +1,224 @@
+"""Observer streams: what a process observed, sent in batches beside its control samples.
+
+A process of the stack wakes once per control tick; on this project's 2-vCPU build machine each
+Zenoh wake-up costs 85-340 us of CPU, and the cost is per wake-up, not per message (several puts
+in one tick cost about what one does). So only the control samples travel at their own moment;
+everything that only observers read -- telemetry, loop timing, the relay's ground truth, the link
+payloads as the relay and the receivers saw them, the CAN frames of a site's bus -- is appended
+to the process's :class:`ObserverStream` and leaves as one :class:`~hil.messages.ObserverBatch`
+every ``interval`` (20 ms), put from the control thread right after a control sample, so the
+batch rides in a wake-up that happens anyway.
+
+A batch is published on ``<rig>/observe/<producer>`` with congestion control DROP at the lowest
+data priority through a Zenoh *advanced publisher* that keeps the last ``cache`` seconds of
+batches: a recorder (or a live view) that stalls can never back-pressure a control path through
+the router, and when it resumes it fetches the batches it missed from that cache. What it cannot
+fetch it reports exactly: each batch carries its sequence number and the producer's cumulative
+count of messages per channel (:attr:`~hil.messages.ObserverBatch.totals`).
+
+Every stream also answers ``<rig>/clock/<producer>`` queries with its wall clock, from which a
+recorder on another host estimates that host's clock offset (:func:`clock_reply`).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from hil.messages import (
+    FRAME_ERROR,
+    FRAME_EXTENDED,
+    FRAME_FD,
+    FRAME_REMOTE,
+    OBSERVE_PREFIX,
+    ObserverBatch,
+    encode_batch,
+)
+
+log = logging.getLogger(__name__)
+
+FLUSH_INTERVAL_S = 0.02
+CACHE_S = 30.0  # seconds of batches a producer keeps for a receiver that fell behind
+MAX_PENDING = 200_000  # observations held between flushes before the oldest are discarded
+CLOCK_PREFIX = "clock"
+
+
+@cache
+def host_id() -> str:
+    """This host's clock domain: processes with the same id read the same ``CLOCK_REALTIME``.
+
+    The kernel's boot id (shared by every container and network namespace on one kernel), else
+    the host name.
+    """
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()[:64]
+    except OSError:
+        return socket.gethostname()[:64]
+
+
+def frame_flags(msg: Any) -> int:
+    """The :data:`~hil.messages.ObservedFrame` flags of a python-can message."""
+    return ((FRAME_EXTENDED if msg.is_extended_id else 0) | (FRAME_ERROR if msg.is_error_frame else 0)
+            | (FRAME_REMOTE if msg.is_remote_frame else 0) | (FRAME_FD if getattr(msg, "is_fd", False) else 0))
+
+
+def frame_stamp(msg: Any, log_ns: int) -> int:
+    """A frame's own timestamp in ns when it is plausible (the bus set it), else ``log_ns``."""
+    ts = getattr(msg, "timestamp", 0.0) or 0.0
+    stamp = int(ts * 1e9) if ts == ts and 0 < ts < 1e10 else 0
+    return stamp if 0 < stamp < log_ns + 3_600_000_000_000 else log_ns
+
+
+class ObserverStream:
+    """Collects a process's observations and publishes them in batches (see the module doc).
+
+    :meth:`message` and :meth:`frame` may be called from any thread (they only append to a
+    deque); :meth:`flush` is called from the process's control thread once per tick and puts a
+    batch when one is due. ``publish`` is the batch publisher's ``put`` (``None``: observations
+    are counted and discarded, e.g. ``--no-observe``).
+
+    Parameters
+    ----------
+    producer
+        The process's name (``master``, ``relay``, ``device-slave`` ...): the key suffix.
+    publish
+        ``publish(encoded_batch)``.
+    interval
+        Seconds between batches.
+    max_pending
+        Observations held between two flushes; beyond it the oldest are discarded and counted
+        in :attr:`~hil.messages.ObserverBatch.overflow` (only when nobody flushes).
+    clock
+        Wall clock in ns.
+    """
+
+    def __init__(self, producer: str, publish: Callable[[bytes], Any] | None, *,
+                 interval: float = FLUSH_INTERVAL_S, max_pending: int = MAX_PENDING,
+                 clock: Callable[[], int] = time.time_ns):
+        self.producer = producer
+        self._publish = publish
+        self.interval_ns = int(interval * 1e9)
+        self.clock = clock
+        self.host = host_id()
+        self._messages: deque[tuple[str, int, bytes]] = deque()
+        self._frames: deque[tuple] = deque()
+        self.max_pending = max_pending
+        self.totals: dict[str, int] = {}
+        self.seq = 0
+        self.overflow = 0
+        self.batches = 0
+        self.publish_failures = 0
+        self.largest = 0
+        self._next_flush = 0
+        self._flush_lock = threading.Lock()
+
+    # -- observations (any thread) -------------------------------------------------------
+
+    def message(self, topic: str, log_ns: int, payload: bytes) -> None:
+        """Observe one message of channel ``topic``, logged at ``log_ns``."""
+        if len(self._messages) < self.max_pending:
+            self._messages.append((topic, log_ns, payload))
+        else:
+            self.overflow += 1
+
+    def frame(self, site: str, log_ns: int, msg: Any) -> None:
+        """Observe one python-can frame on ``site``'s bus, seen at ``log_ns``."""
+        if len(self._frames) >= self.max_pending:
+            self.overflow += 1
+            return
+        self._frames.append((site, log_ns, frame_stamp(msg, log_ns), msg.arbitration_id, frame_flags(msg),
+                             bytes(msg.data)))
+
+    # -- batches (the control thread) ----------------------------------------------------
+
+    def due(self, now_ns: int) -> bool:
+        return now_ns >= self._next_flush
+
+    def flush(self, now_ns: int | None = None, *, force: bool = False) -> bool:
+        """Publish a batch if one is due (or ``force``); True when one was put."""
+        now = self.clock() if now_ns is None else now_ns
+        if not force and now < self._next_flush:
+            return False
+        if not self._flush_lock.acquire(blocking=force):
+            return False
+        try:
+            self._next_flush = now + self.interval_ns
+            msgs, frames = self._drain(self._messages), self._drain(self._frames)
+            if not msgs and not frames and not force and self.seq and now - self._last_sent < 1_000_000_000:
+                return False  # nothing to say: still a batch a second, so receivers see the producer
+            totals = self.totals
+            for topic, _, _ in msgs:
+                totals[topic] = totals.get(topic, 0) + 1
+            for f in frames:
+                topic = f"can/{f[0]}/raw"
+                totals[topic] = totals.get(topic, 0) + 1
+            batch = ObserverBatch(producer=self.producer, host=self.host, seq=self.seq, sent_ns=self.clock(),
+                                  messages=msgs, frames=frames, totals=dict(totals), overflow=self.overflow)
+            self.seq += 1
+            self._last_sent = now
+            if self._publish is None:
+                return False
+            data = encode_batch(batch)
+            self.largest = max(self.largest, len(data))
+            try:
+                self._publish(data)
+            except Exception:
+                self.publish_failures += 1
+                if self.publish_failures in (1, 10, 100) or self.publish_failures % 1000 == 0:
+                    log.exception("%s: publishing an observer batch failed (%d so far)", self.producer,
+                                  self.publish_failures)
+                return False
+            self.batches += 1
+            return True
+        finally:
+            self._flush_lock.release()
+
+    _last_sent = 0
+    _overflow_logged = 0
+
+    def _drain(self, dq: deque) -> list:
+        n = len(dq)
+        if self.overflow != self._overflow_logged:
+            self._overflow_logged = self.overflow
+            log.warning("%s: observer buffer was full: %d observations discarded so far", self.producer,
+                        self.overflow)
+        pop = dq.popleft
+        return [pop() for _ in range(n)]
+
+    def close(self) -> None:
+        """Put what is pending (one last batch)."""
+        self.flush(force=True)
+
+
+def clock_reply(producer: str) -> Callable[[], bytes]:
+    """The payload a stream's clock queryable answers with: producer, host and wall clock."""
+    import json
+
+    host = host_id()
+
+    def reply() -> bytes:
+        return json.dumps({"producer": producer, "host": host, "now_ns": time.time_ns()}).encode()
+
+    return reply
+
+
+def open_stream(zn: Any, producer: str, *, interval: float = FLUSH_INTERVAL_S, cache_s: float = CACHE_S,
+                enabled: bool = True) -> ObserverStream:
+    """An :class:`ObserverStream` publishing on ``zn`` (a :class:`hil.transport.ZenohNode`).
+
+    Declares the advanced batch publisher with a cache of ``cache_s`` seconds of batches and the
+    clock queryable; both are undeclared with the session.
+    """
+    if not enabled:
+        return ObserverStream(producer, None, interval=interval)
+    samples = max(16, int(round(cache_s / interval)))
+    pub = zn.batch_publisher(f"{OBSERVE_PREFIX}/{producer}", cache_samples=samples)
+    zn.queryable(f"{CLOCK_PREFIX}/{producer}", clock_reply(producer))
+    return ObserverStream(producer, pub.put, interval=interval)

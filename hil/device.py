@@ -5,9 +5,9 @@
 * **the link**: the scenario's true arm for the role (``assembly.master_plant``/``slave_plant``:
   nonlinearity, parameter scaling and, for the slave, the environment), integrated in real time by
   a :class:`hil.rt.RateLoop` at ``rate`` Hz with the motor torque held over each step;
-* **the motor driver** (CubeMars AK / mini-cheetah MIT mode, :mod:`hil.can.mit`): a reader thread
-  answers every frame on the motor's ID at once with the current state (position relative to the
-  zero offset, velocity, torque being applied, temperature, fault code). The driver applies
+* **the motor driver** (CubeMars AK / mini-cheetah MIT mode, :mod:`hil.can.mit`): every frame on
+  the motor's ID is answered at once with the current state (position relative to the zero
+  offset, velocity, torque being applied, temperature, fault code). The driver applies
   ``kp (p_des - p) + kd (v_des - v) + t_ff``, limited to the motor's torque limit, and only in
   motor mode. Entering motor mode resets the command to zero and starts the watchdog; exiting
   applies zero torque; "set zero" makes the current position read 0 (in any mode). Command frames
@@ -20,9 +20,9 @@
   link's state; the master's handle force ``F_h(t)`` from the scenario's operator model at
   ``t = (time.time_ns() - t0_ns) / 1e9``; optional Gaussian noise (``noise_std``, seeded).
 
-Thread use is lock-free on the hot paths: the loop thread owns the link and publishes its state as
-one tuple, the reader thread owns the driver's mode/command and publishes it as one tuple; each
-reads the other's tuple in a single reference load. Malformed frames (wrong DLC, remote or FD
+One thread does it all, woken by the bus (see :meth:`VirtualDevice.run`): the link is integrated
+over every grid point up to the moment a frame arrives, then the frame is answered, so a site
+costs one wake-up per command. Malformed frames (wrong DLC, remote or FD
 frames on the motor's ID, undecodable datagrams) and frames with unknown IDs are counted and
 ignored; nothing a bus delivers stops the device.
 """
@@ -173,7 +173,6 @@ class VirtualDevice:
         self._force_seq = 0
         self._stop = threading.Event()
         self._send_lock = threading.Lock()
-        self._reader: threading.Thread | None = None
         import can
 
         self._message = can.Message
@@ -278,29 +277,6 @@ class VirtualDevice:
         else:
             c.reply_send_errors += 1
 
-    def _read(self) -> None:
-        bus, handle, stop = self.bus, self.handle, self._stop
-        while not stop.is_set():
-            try:
-                msg = bus.recv(RECV_TIMEOUT)
-            except Exception as exc:
-                if stop.is_set() or bus_closed(bus, exc):
-                    return
-                if isinstance(exc, self._can_error) and not isinstance(exc.__cause__, OSError):
-                    self.counters.malformed += 1  # e.g. an undecodable udp_multicast datagram
-                    log.debug("undecodable frame: %s", exc)
-                    continue
-                log.warning("CAN receive failed: %s", exc)
-                stop.wait(RECV_TIMEOUT)
-                continue
-            if msg is None:
-                continue
-            try:
-                handle(msg)
-            except Exception:  # never let one frame end the reader
-                self.counters.malformed += 1
-                log.exception("frame %r could not be handled", msg)
-
     def tick_function(self) -> Callable[[int, int], None]:
         """The loop body ``tick(k, deadline_ns)``: one integration step, the force frame when due.
 
@@ -361,39 +337,87 @@ class VirtualDevice:
         on_ready: Callable[[], None] | None = None,
         on_timing: Callable[[LoopTiming], None] | None = None,
     ) -> None:
-        """Run the reader thread and the integration loop until ``stop()`` or :meth:`stop`.
+        """Serve the bus and integrate the link until ``stop()`` or :meth:`stop`.
 
-        ``on_ready`` is called once the reader runs, right before the first tick; ``on_timing``
+        One thread, woken by the bus: a frame is answered at once (as the driver's firmware
+        does), after the link has been integrated over every grid point ``t0 + k / rate`` up to
+        now with the torque that was applied then (the torque only changes with a command, so
+        this is exactly the fixed-step, zero-order-hold integration a separate timer loop would
+        do), and the force sensor's frame of each grid point goes out in the same wake-up. When
+        no frame arrives for 1.5 periods the device wakes on its own, integrates and streams, so
+        the arm moves and the sensor reports with no host talking. After sending, the frames
+        already waiting (the bus's loopback copies of its own frames on ``udp_multicast``) are
+        read without sleeping again. A grid point integrated more than two periods after its
+        time counts as an overrun (an event-driven step is up to one period late by design).
+
+        ``on_ready`` is called once the loop runs, right before the first step; ``on_timing``
         gets the loop statistics about once a second (and once at the end).
         """
         self._stop.clear()
-        self._reader = threading.Thread(
-            target=self._read, name=f"device-{self.role}-can", daemon=True
-        )
-        self._reader.start()
         body = self.tick_function()
-        every = max(1, round(self.rate))
         loop, wall = self.loop, self.wall
-        if on_timing is not None:
-            inner = body
-
-            def body(k: int, deadline: int) -> None:
-                inner(k, deadline)
-                if k % every == every - 1:
-                    on_timing(loop.timing(wall(), self.rx_stats()))
-
-        flag = self._stop
+        clock = time.monotonic_ns
+        period = loop.period_ns
+        overrun = 2 * period
+        silent = period + period // 2
+        max_lag = loop.max_lag_ns
+        every = max(1, round(self.rate))
+        bus, handle, flag = self.bus, self.handle, self._stop
+        can_error = self._can_error
+        c = self.counters
 
         def should_stop() -> bool:
             return flag.is_set() or (stop is not None and stop())
 
+        def receive(timeout: float) -> Any:
+            try:
+                return bus.recv(timeout)
+            except Exception as exc:
+                if flag.is_set() or bus_closed(bus, exc):
+                    flag.set()
+                    return None
+                if isinstance(exc, can_error) and not isinstance(exc.__cause__, OSError):
+                    c.malformed += 1  # e.g. an undecodable udp_multicast datagram
+                    log.debug("undecodable frame: %s", exc)
+                    return None
+                log.warning("CAN receive failed: %s", exc)
+                flag.wait(RECV_TIMEOUT)
+                return None
+
+        def serve(msg: Any) -> None:
+            try:
+                handle(msg)
+            except Exception:  # never let one frame end the loop
+                c.malformed += 1
+                log.exception("frame %r could not be handled", msg)
+
         try:
             if on_ready is not None:
                 on_ready()
-            loop.run(body, should_stop)
+            t0 = clock()
+            k = 0
+            while not should_stop():
+                due = t0 + k * period
+                wait = due + silent - clock()
+                msg = receive(min(max(wait, 0), RECV_TIMEOUT * 1e9) * 1e-9)
+                now = clock()
+                if now - due > max_lag:  # hopelessly behind (the host stalled): re-anchor
+                    loop.resyncs += 1
+                    t0 = now - k * period
+                while t0 + k * period <= now:
+                    d = t0 + k * period
+                    start = clock()
+                    body(k, d)
+                    loop.record_tick(start, d, clock(), overrun_ns=overrun)
+                    k += 1
+                    if on_timing is not None and k % every == 0:
+                        on_timing(loop.timing(wall(), self.rx_stats()))
+                if msg is not None:
+                    serve(msg)
+                    while (msg := receive(0.0)) is not None:  # what already waits: no new wake-up
+                        serve(msg)
         finally:
             flag.set()
-            self._reader.join(timeout=2.0)
             if on_timing is not None:
                 try:
                     on_timing(loop.timing(wall(), self.rx_stats()))
@@ -427,7 +451,6 @@ class DeviceOptions:
 def run_device(opts: DeviceOptions, stop: Any) -> int:
     """Open the bus (and the Zenoh session), run a :class:`VirtualDevice` until ``stop`` is set."""
     import contextlib
-    import sys
 
     from hil.can.bus import open_bus, parse_can_spec
     from hil.messages import encode
@@ -436,8 +459,6 @@ def run_device(opts: DeviceOptions, stop: Any) -> int:
     spec = parse_can_spec(opts.can)
     _role_arm(opts.scenario, opts.role)
     rt_note = tune_process(realtime=opts.realtime, cpu=opts.cpu)
-    # the reader thread must get the GIL quickly when a command arrives
-    sys.setswitchinterval(5e-5)
     with contextlib.ExitStack() as stack:
         on_ready = on_timing = None
         if opts.zenoh is not None:

@@ -142,7 +142,7 @@ class Node:
         rt_note = tune_process(realtime=self.opts.realtime, cpu=self.opts.cpu)
         motor, force = self.device_specs()
         self._decode = decoder(self.rx_type).decode
-        loop = RateLoop(self.rate, self.role, realtime_note=rt_note)
+        loop = RateLoop(self.rate, self.role, realtime_note=rt_note, align=True)
         deadline = None
         if self.opts.duration is not None:
             deadline = time.monotonic() + self.opts.duration
@@ -150,7 +150,8 @@ class Node:
             self.observer = obs = open_stream(zn, self.role)
             site_name = self.role
             on_frame = (lambda log_ns, msg: obs.frame(site_name, log_ns, msg)) if self.opts.capture_can else None
-            with open_bus(self.opts.can) as bus, MotorClient(bus, motor, force, on_frame=on_frame,
+            # no reader thread: each tick polls the frames that arrived since the last one
+            with open_bus(self.opts.can) as bus, MotorClient(bus, motor, force, start=False, on_frame=on_frame,
                                                              echoes_own=echoes_own_frames(self.opts.can)) as client:
                 return self._run(stop, zn, obs, client, loop, rt_note, deadline)
 
@@ -285,7 +286,10 @@ class MasterNode(Node):
         put_tx, observe, flush = tx.put, obs.message, obs.flush
         watch = self.watch
 
+        poll = client.poll
+
         def step(now_ns: int) -> None:
+            poll()
             reply = client.latest_reply
             watch.check(now_ns, reply)
             x_m, v_m = (reply.position, reply.velocity) if reply is not None else (0.0, 0.0)
@@ -317,7 +321,10 @@ class SlaveNode(Node):
         put_tx, observe, flush = tx.put, obs.message, obs.flush
         watch = self.watch
 
+        poll = client.poll
+
         def step(now_ns: int) -> None:
+            poll()
             reply = client.latest_reply
             watch.check(now_ns, reply)
             x_s, v_s = (reply.position, reply.velocity) if reply is not None else (0.0, 0.0)

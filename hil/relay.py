@@ -61,6 +61,9 @@ LATE_NS = 1_000_000  # a copy published this much later than due counts as late
 HIST_BIN_NS = 1_000  # cumulative error histogram: 1 us bins ...
 HIST_BINS = 100_000  # ... up to 100 ms (beyond: the last bin; the exact max is kept)
 _PR_SET_TIMERSLACK = 29
+# the scheduler thread runs this many SCHED_FIFO levels above the process (the nodes' level): a
+# copy that is due preempts a node's tick instead of waiting for a CPU behind it
+SCHEDULER_BOOST = 10
 
 
 Publish = Callable[[str, bytes], None]  # (direction, payload)
@@ -74,6 +77,21 @@ def set_timer_slack(ns: int = 1) -> bool:
         return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) == 0
     except (OSError, AttributeError):
         return False
+
+
+def boost_thread(levels: int) -> int | None:
+    """Raise the calling thread's SCHED_FIFO priority by ``levels`` (when it is SCHED_FIFO and
+    permitted); returns the new priority, or None."""
+    import os
+
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO:
+            return None
+        prio = min(os.sched_get_priority_max(os.SCHED_FIFO), os.sched_getparam(0).sched_priority + levels)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        return prio
+    except (AttributeError, OSError):
+        return None
 
 
 def corrupt_payload(
@@ -262,6 +280,7 @@ class Relay:
         self.publish_failures = 0
         self.discarded = 0
         self.timer_slack = False
+        self.boosted: int | None = None
         self.t0_ns: int | None = None  # the profiles' time zero, once set by set_t0
 
     def set_t0(self, t0_ns: int) -> None:
@@ -424,6 +443,7 @@ class Relay:
 
     def _run(self) -> None:
         self.timer_slack = set_timer_slack(1)
+        self.boosted = boost_thread(SCHEDULER_BOOST)
         clock = self.clock
         cond = self._cond
         heap = self._heap

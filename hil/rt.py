@@ -88,10 +88,17 @@ class RateLoop:
         Seconds behind schedule after which the schedule is re-anchored instead of catching up.
     clock
         Monotonic clock in ns (injectable for tests).
+    align
+        Put the deadlines on whole multiples of the period of ``clock`` (``CLOCK_MONOTONIC`` is
+        one clock for every process of a host), so that loops of the same rate in different
+        processes tick together: the master's and the slave's samples then reach the relay in
+        the same moment, and the stack wakes fewer times per tick.
     """
 
     def __init__(self, rate: float, name: str, *, max_lag: float = 0.5,
-                 clock: Callable[[], int] = time.monotonic_ns, realtime_note: str = "none", spin_ns: int = SPIN_NS):
+                 clock: Callable[[], int] = time.monotonic_ns, realtime_note: str = "none", spin_ns: int = SPIN_NS,
+                 align: bool = False):
+        self.align = align
         self.rate = float(rate)
         self.period_ns = round(1e9 / rate)
         self.name = name
@@ -119,6 +126,8 @@ class RateLoop:
         clock = self.clock
         period = self.period_ns
         t0 = clock()
+        if self.align:
+            t0 = -(-t0 // period) * period
         k = 0
         win = self._window
         while not stop():
@@ -143,6 +152,20 @@ class RateLoop:
             win.compute.append(clock() - start)
             k += 1
             self.ticks = k
+
+    def record_tick(self, start: int, deadline: int, end: int, *, overrun_ns: int | None = None) -> None:
+        """Account one tick executed at ``start`` for ``deadline`` (ending at ``end``) by a driver
+        other than :meth:`run` (an event-driven loop); late by more than ``overrun_ns`` (default
+        half a period) is an overrun."""
+        win = self._window
+        if self._last_start is not None:
+            win.periods.append(start - self._last_start)
+        win.lateness.append(start - deadline)
+        win.compute.append(end - start)
+        self._last_start = start
+        if start - deadline > (self.period_ns // 2 if overrun_ns is None else overrun_ns):
+            self.overruns += 1
+        self.ticks += 1
 
     def timing(self, stamp_ns: int, rx: ReceiverStats | None = None, device: DeviceStats | None = None) -> LoopTiming:
         """Statistics since the previous call (and cumulative counters), then reset the window.

@@ -18,17 +18,19 @@ timing message minus those of the last one before ``t0``, summed over the segmen
 that restarted (its ``ticks`` drop).
 
 A stale onset (telemetry ``stale`` False to True; the master receives ``s2m``, the slave
-``m2s``) looks at ``[onset - stale_timeout + 5 ms, onset - 5 ms]``: when packets of that
-direction reached the relay then (``t_in``) and it delivered no fresh copy (``t_out``; fresh: not
-corrupted, not older than a copy delivered before it), the relay held or dropped them as the
-profile said: *explained by the network*. Otherwise it is the rig's: the receiver did not take a
-delivered copy in time, the relay (or the router before it) received nothing although the sender
-sent (``link/<dir>/tx``), or the sender sent nothing. Onsets within 3 s after an injected fault,
-or within 3 s after a restarted process's first timing message, are not held against the rig.
+``m2s``) looks at the relay in ``W = [onset - stale_timeout + 5 ms, onset - 5 ms]``. It is the
+rig's when the relay delivered a fresh copy in ``W`` (fresh: not corrupted, not older than a
+copy delivered before; the receiver did not take it in time); when nothing reached the relay for
+a stale timeout after the last fresh copy it delivered (the sender stalled, or, if
+``link/<dir>/tx`` shows it sending, the relay or the router before it fell behind); or when a
+copy the profile made due in ``W`` left the relay later. Otherwise the relay held or dropped the
+packets as the profile said: *explained by the network*. Onsets within 3 s after an injected
+fault, or within 3 s after a restarted process's first timing message, are not held against it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -85,7 +87,8 @@ class RigCheck:
         ``{"unknown": True}``.
     recorder
         ``lost_messages``, ``lost_by_topic``, ``lag_p50_ns``, ``lag_p99_ns``, ``lag_max_ns``
-        (``observers`` when recorded), or ``{"unknown": True, "why": ...}``.
+        (``observers``, ``malformed_batches``, ``zenoh_misses`` when recorded), or
+        ``{"unknown": True, "why": ...}``.
     thresholds
         The thresholds used.
     """
@@ -159,10 +162,8 @@ def rig_check(rec: Any, scen: Any = None, *, cpu_percent: dict[str, float] | Non
     if scen is None:
         from hil.analysis.recorded import scenario_of
 
-        try:
+        with contextlib.suppress(Exception):  # no scenario stored: the default stale timeout
             scen = scenario_of(rec)
-        except Exception:  # no scenario stored: the default stale timeout
-            scen = None
     start, end = _run_window(rec, topics, scen)
     reasons: list[str] = []
     behind: list[str] = []
@@ -193,7 +194,7 @@ def rig_check(rec: Any, scen: Any = None, *, cpu_percent: dict[str, float] | Non
         fail("recorder", f"recorder lost {_int(recorder['lost_messages'])} messages"
                          f"{' (' + detail + ')' if detail else ''} (threshold {th.recorder_lost})")
 
-    stale_ns = int(round(_stale_timeout(scen) * 1e9))
+    stale_ns = int(round(float(scen.spec.safety.stale_timeout if scen is not None else 0.1) * 1e9))
     windows = _fault_windows(faults or [], rec, topics, start)
     for node, (tel_topic, direction, sender) in RECEIVERS.items():
         if tel_topic not in topics:
@@ -208,13 +209,14 @@ def rig_check(rec: Any, scen: Any = None, *, cpu_percent: dict[str, float] | Non
         onsets = onsets[~in_fault]
         tx = f"link/{direction}/tx"
         sent = rec.table(tx, ["stamp_ns"])["stamp_ns"] if tx in topics else None
-        cause = _stale_causes(events, sent, direction, onsets, stale_ns)
+        cause = np.array(_stale_causes(events, sent, direction, onsets, stale_ns), dtype=object)
         p.update(stale_explained=int(np.count_nonzero(cause == "network")),
                  stale_unexplained=int(np.count_nonzero(cause != "network")))
         for kind, who, text in (
                 ("receiver", node, f"although the relay delivered {direction} samples in time (not taken in time)"),
                 ("relay", "relay", f"while the {sender} sent {direction} samples, none of which reached the relay "
                                    "(the relay or the router fell behind)"),
+                ("late", "relay", f"because the relay sent {direction} samples out later than their delay"),
                 ("sender", sender, f"with no {direction} sample sent by the {sender} (it stalled)")):
             hit = cause == kind
             if hit.any():
@@ -223,12 +225,8 @@ def rig_check(rec: Any, scen: Any = None, *, cpu_percent: dict[str, float] | Non
 
     for name, pct in (cpu_percent or {}).items():
         processes.setdefault(name, {})["cpu_percent"] = float(pct)
-    if reasons:
-        valid, status = False, "invalid"
-    elif not timing:
-        valid, status = None, "inconclusive"
-    else:
-        valid, status = True, "valid"
+    valid = False if reasons else (True if timing else None)
+    status = {False: "invalid", True: "valid", None: "inconclusive"}[valid]
     check = RigCheck(valid, status, reasons, behind, processes, relay, recorder, th)
     log.info("rig check: %s%s", status, f" ({'; '.join(reasons)})" if reasons else "")
     return check
@@ -254,10 +252,6 @@ def _run_window(rec: Any, topics: set[str], scen: Any) -> tuple[int, float]:
         duration = float(scen.spec.duration)
     t0 = int(t0 or 0)
     return t0, (t0 + duration * 1e9 if duration is not None else math.inf)
-
-
-def _stale_timeout(scen: Any) -> float:
-    return float(scen.spec.safety.stale_timeout) if scen is not None else 0.1
 
 
 # --- processes ---------------------------------------------------------------------------------
@@ -322,31 +316,45 @@ def _relay(events: dict[str, np.ndarray], start: int, end: float) -> dict[str, d
 
 
 def _stale_causes(events: dict[str, np.ndarray], sent: np.ndarray | None, direction: str, onsets: np.ndarray,
-                  stale_ns: int) -> np.ndarray:
-    """Per onset, what happened in its window: ``"network"`` (packets reached the relay, no fresh
-    copy left it), ``"receiver"`` (a fresh copy left it), ``"relay"`` (the sender sent, per
-    ``link/<dir>/tx``, but nothing reached the relay) or ``"sender"`` (it sent nothing)."""
+                  stale_ns: int) -> list[str]:
+    """What happened before each onset (see the module notes): ``"receiver"``, ``"sender"``,
+    ``"relay"`` or ``"network"``."""
     sel = events["direction"] == direction
-    t_in = np.sort(events["t_in_ns"][sel].astype(np.int64))
-    t_out, seq = events["t_out_ns"][sel], events["seq"][sel]
+    t_in, t_out, seq = events["t_in_ns"][sel].astype(np.int64), events["t_out_ns"][sel], events["seq"][sel]
     ok = np.isfinite(t_out) & ~events["dropped"][sel] & ~events["corrupted"][sel]
-    order = np.argsort(t_out[ok], kind="stable")
-    t_out, seq = t_out[ok][order], seq[ok][order]
-    fresh = np.ones(seq.size, dtype=bool)
-    if seq.size > 1:  # newest sample wins: an older copy refreshes nothing, unless the sender restarted
-        restart = (np.diff(seq) < 0) & (np.diff(t_out) > stale_ns)
-        for idx in np.split(np.arange(seq.size), np.flatnonzero(restart) + 1):
-            s = seq[idx]
-            fresh[idx[1:]] = s[1:] > np.maximum.accumulate(s)[:-1]
-    lo, hi = onsets - stale_ns + MARGIN_NS, onsets - MARGIN_NS
+    due = t_in + events["delay_ns"][sel]
+    arrivals = np.sort(t_in)
+    sent = np.sort(sent.astype(np.int64)) if sent is not None else np.zeros(0, dtype=np.int64)
+    idx = np.flatnonzero(ok)
+    idx = idx[np.argsort(t_out[idx], kind="stable")]
+    fresh = np.ones(idx.size, dtype=bool)
+    if idx.size > 1:  # newest sample wins: an older copy refreshes nothing, unless the sender restarted
+        s, restart = seq[idx], (np.diff(seq[idx]) < 0) & (np.diff(t_out[idx]) > stale_ns)
+        for part in np.split(np.arange(idx.size), np.flatnonzero(restart) + 1):
+            fresh[part[1:]] = s[part[1:]] > np.maximum.accumulate(s[part])[:-1]
+    idx = idx[fresh]
+    out_fresh = t_out[idx]
 
-    def count(times: np.ndarray) -> np.ndarray:
-        return np.searchsorted(times, hi, side="right") - np.searchsorted(times, lo, side="left")
+    def between(times: np.ndarray, lo: float, hi: float) -> int:
+        return int(np.searchsorted(times, hi, side="right") - np.searchsorted(times, lo, side="left"))
 
-    delivered, arrived = count(t_out[fresh]), count(t_in)
-    sent_n = count(np.sort(sent.astype(np.int64))) if sent is not None else np.zeros(onsets.size, dtype=int)
-    return np.where(delivered > 0, "receiver", np.where(arrived > 0, "network",
-                                                         np.where(sent_n > 0, "relay", "sender")))
+    causes = []
+    for onset in onsets.tolist():
+        lo, hi = onset - stale_ns + MARGIN_NS, onset - MARGIN_NS
+        k = int(np.searchsorted(out_fresh, lo, side="left"))
+        if between(out_fresh, lo, hi):
+            causes.append("receiver")
+            continue
+        prev_in, prev_seq = (int(t_in[idx[k - 1]]), int(seq[idx[k - 1]])) if k else (lo, -1)
+        j = int(np.searchsorted(arrivals, prev_in, side="right"))
+        nxt = int(arrivals[j]) if j < arrivals.size else math.inf
+        if nxt - prev_in > stale_ns - MARGIN_NS:  # nothing reached the relay for a stale timeout
+            causes.append("relay" if between(sent, prev_in + MARGIN_NS, min(nxt, hi) - MARGIN_NS) else "sender")
+        elif np.any(ok & (seq > prev_seq) & (due >= lo) & (due <= hi)):  # due in the window, sent out later
+            causes.append("late")
+        else:
+            causes.append("network")
+    return causes
 
 
 # --- stale onsets and faults -------------------------------------------------------------------
@@ -405,6 +413,9 @@ def _recorder(meta: dict[str, str] | None) -> dict[str, Any]:
     out: dict[str, Any] = {"lost_messages": int(lost), "lost_by_topic": by_topic}
     for key in ("lag_p50_ns", "lag_p99_ns", "lag_max_ns"):
         out[key] = _num(meta.get(key), float)
+    for key in ("malformed_batches", "zenoh_misses"):  # reported, not judged
+        if _num(meta.get(key)) is not None:
+            out[key] = _num(meta.get(key))
     if observers is not None:
         out["observers"] = observers
     return out
@@ -442,10 +453,8 @@ def _plain(value: Any) -> Any:
         return {str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [_plain(v) for v in value]
-    if isinstance(value, np.bool_ | bool):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
+    if isinstance(value, np.bool_ | np.integer):
+        return value.item()
     if isinstance(value, float | np.floating):
         return float(value) if math.isfinite(value) else None
     return value

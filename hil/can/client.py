@@ -1,9 +1,12 @@
 """The node side of a site's bus: :class:`MotorClient` speaks MIT mode, reads the force sensor.
 
-A reader thread decodes every frame; the newest reply and the newest force reading are each kept
-as one immutable tuple, replaced by a single reference store, so the node's loop reads them
-without a lock (:attr:`MotorClient.latest_reply`, :attr:`MotorClient.latest_force`). Frames that do
-not decode are counted, never raised.
+Frames are decoded either by a reader thread (``start=True``) or, as the real-time nodes do, by
+:meth:`MotorClient.poll` at the start of each control tick: the frames that arrived since the
+last tick are read in the tick's own wake-up, so a site's bus costs the node no thread wake-ups
+of its own. The newest reply and the newest force reading are each kept as one immutable tuple,
+replaced by a single reference store, so the node's loop reads them without a lock
+(:attr:`MotorClient.latest_reply`, :attr:`MotorClient.latest_force`). Frames that do not decode
+are counted, never raised.
 """
 
 from __future__ import annotations
@@ -127,8 +130,49 @@ class MotorClient:
             )
         }
 
+    def poll(self, timeout: float = 0.0) -> int:
+        """Read and decode every frame already received (waiting up to ``timeout`` for the
+        first); returns how many. For a client without a reader thread."""
+        bus, handle = self.bus, self.handle
+        n = 0
+        wait = timeout
+        while True:
+            try:
+                msg = bus.recv(wait)
+            except Exception as exc:
+                if bus_closed(bus, exc):
+                    return n
+                if isinstance(exc, self._can_error) and not isinstance(exc.__cause__, OSError):
+                    self.malformed += 1  # e.g. an undecodable udp_multicast datagram
+                    wait = 0.0
+                    continue
+                log.warning("CAN receive failed: %s", exc)
+                return n
+            if msg is None:
+                return n
+            wait = 0.0
+            n += 1
+            try:
+                handle(msg)
+            except Exception:  # never let one frame end the loop
+                self.malformed += 1
+                log.exception("frame %r could not be handled", msg)
+
     def wait_reply(self, after: int = -1, timeout: float = 0.1) -> MotorState | None:
-        """Wait for a reply with ``count > after`` (``after=-1``: any); ``None`` on timeout."""
+        """Wait for a reply with ``count > after`` (``after=-1``: any); ``None`` on timeout.
+
+        Without a reader thread it polls the bus meanwhile.
+        """
+        if self._thread is None:
+            end = time.monotonic() + timeout
+            while True:
+                r = self._reply
+                if r is not None and r.count > after:
+                    return r
+                left = end - time.monotonic()
+                if left <= 0:
+                    return None
+                self.poll(min(left, 0.01))
         with self._cond:
             self._waiting += 1
             try:

@@ -60,10 +60,11 @@ def build() -> argparse.ArgumentParser:
     t.add_argument(
         "--spin-us",
         type=float,
-        default=100.0,
+        default=0.0,
         metavar="US",
-        help="busy-wait this long before each due time (100; 200 halves the p99 error on an idle "
-        "machine but costs ~10 %% more CPU, which the rest of the stack needs on 2 cores)",
+        help="busy-wait this long before each due time (0: sleep until it, which holds the p99 "
+        "error near 200 us on the 2-vCPU build machine; each 100 us of spin costs about 10 %% of "
+        "a core at 1 kHz per direction, which the rest of the stack needs there)",
     )
     t.add_argument(
         "--late-us",

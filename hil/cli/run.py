@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 from pathlib import Path
 
 from hil.cli.common import add_scenario_options, cli_entry, parser
+
+log = logging.getLogger(__name__)
 
 
 def build() -> argparse.ArgumentParser:
@@ -97,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
     summary["exit_codes"] = codes
     if faults:
         summary["faults"] = [f"{f.action}:{f.target}@{f.at:g}" for f in faults]
+    rig, rig_text = check_rig(lp.recording, lp.out_dir, scen)
+    apply_rig(summary, rig)
     launcher.save_summary(lp, summary)
     if args.json:
         json.dump(json_safe(summary), sys.stdout, indent=1)
@@ -104,12 +109,66 @@ def run(args: argparse.Namespace) -> int:
     else:
         from hil.cli.sim import format_summary
 
-        print(format_summary({k: v for k, v in summary.items() if k != "exit_codes"}))
+        print(format_summary({k: v for k, v in summary.items() if k not in ("exit_codes", "rig")}))
+        print(f"\n{rig_text}")
         print(f"\nrecording: {lp.recording}\nlogs:      {lp.out_dir / 'logs'}")
+    if rig["status"] == "invalid":
+        print(f"hil run: invalid run: {'; '.join(rig['reasons'])}", file=sys.stderr)
     if failed:
         print(f"error: processes exited with a failure status: {failed} (see {lp.out_dir / 'logs'})", file=sys.stderr)
-        return 1
-    return 0
+    return exit_status(failed, rig["status"])
+
+
+#: exit statuses of ``hil run`` (2, bad input, comes from :func:`hil.cli.common.cli_entry`)
+EXIT_OK, EXIT_FAILED, EXIT_INVALID = 0, 1, 3
+
+
+def exit_status(failed: dict[str, int], rig_status: str) -> int:
+    """``hil run``'s exit status: 1 when a process failed, else 3 for an invalid run, else 0
+    (a valid or inconclusive run)."""
+    if failed:
+        return EXIT_FAILED
+    return EXIT_INVALID if rig_status == "invalid" else EXIT_OK
+
+
+def check_rig(recording: Path, out_dir: Path, scen) -> tuple[dict, str]:
+    """:func:`hil.analysis.rig.rig_check` of a finished run, with the launcher's ``resources.json``
+    (``cpu_percent``) and ``faults.json``; ``(rig section, its text lines)``. A check that fails
+    is inconclusive, not a lost run."""
+    from hil.analysis.rig import rig_check
+    from hil.recording import open_recording
+
+    def read(name: str):
+        path = out_dir / name
+        try:
+            return json.loads(path.read_text()) if path.is_file() else None
+        except (OSError, ValueError):
+            log.warning("%s is unreadable; the rig check goes without it", path)
+            return None
+
+    resources = read("resources.json")
+    cpu = resources.get("cpu_percent") if isinstance(resources, dict) else None
+    faults = read("faults.json")
+    try:
+        with open_recording(recording) as rec:
+            check = rig_check(rec, scen, cpu_percent=cpu if isinstance(cpu, dict) else None,
+                              faults=faults if isinstance(faults, list) else None)
+        return check.as_dict(), check.format()
+    except Exception as exc:  # the run's metrics stand; only its validity is unknown
+        log.warning("the rig check failed: %s", exc, exc_info=True)
+        return ({"status": "inconclusive", "valid": None, "reasons": [], "behind": [], "error": str(exc)},
+                f"rig  inconclusive: the check failed ({exc})")
+
+
+def apply_rig(summary: dict, rig: dict) -> None:
+    """Put the rig section into ``summary``; an invalid run gets no controller verdict (neither
+    ``stable`` nor ``unstable``, nor its evidence): ``verdict`` is ``invalid``."""
+    summary["rig"] = rig
+    if rig["status"] == "invalid":
+        summary["verdict"] = "invalid"
+        summary["verdict_reason"] = "the rig fell behind: " + "; ".join(rig["reasons"])
+        for key in ("growth_rate", "oscillation_ratio"):
+            summary.pop(key, None)
 
 
 main = cli_entry(run, build)

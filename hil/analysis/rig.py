@@ -444,7 +444,9 @@ def _pct(x: float) -> str:
 
 
 def _ms(ns: Any) -> str:
-    return "n/a" if ns is None or not math.isfinite(ns) else f"{ns / 1e6:.3g} ms"
+    if ns is None or not math.isfinite(ns):
+        return "n/a"
+    return f"{ns / 1e9:.3g} s" if abs(ns) >= 1e9 else f"{ns / 1e6:.3g} ms"
 
 
 def _plain(value: Any) -> Any:

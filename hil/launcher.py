@@ -131,41 +131,13 @@ def default_can() -> dict[str, str]:
     return default_can_specs()
 
 
-HOST_RATE_LIMIT = {2: 500.0, 3: 500.0}  # CPUs -> highest loop rate the whole stack holds (BENCHMARKS.md)
-SLOW_PYTHON_NS = 200.0  # hil.rt.python_speed_ns above which those hosts hold only half that rate
-
-
-def host_rate_limit(cpus: int | None = None, speed_ns: float | None = None) -> tuple[float | None, str]:
-    """Highest loop rate the whole stack holds on this host (None: no limit) and why.
-
-    Seven Python processes exchange about 20 000 messages/s at 1 kHz; on a 2-vCPU virtual machine
-    that needs about 2.2 CPUs (timer wake-ups, multicast CAN frames and Zenoh puts each cost
-    tens of microseconds there), so the stack falls behind, and 500 Hz holds. On a host whose
-    interpreter is slower (:func:`hil.rt.python_speed_ns` above ``SLOW_PYTHON_NS``: 265-290 ns on
-    the build machine on a day it ran everything at half its usual speed, which puts its usual
-    speed near 140 ns) 500 Hz needs more than 2 CPUs too: the recorder falls
-    seconds behind, the router blocks on it and every node stalls for up to a second at a time;
-    250 Hz holds.
-    """
-    if cpus is None:
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    limit = HOST_RATE_LIMIT.get(cpus, 250.0 if cpus < 2 else None)
-    if limit is None:
-        return None, f"{cpus} CPUs"
-    if speed_ns is None:
-        from hil.rt import python_speed_ns
-
-        speed_ns = python_speed_ns()
-    why = f"{cpus} CPU(s)"
-    if speed_ns > SLOW_PYTHON_NS and limit > 250.0:
-        limit /= 2
-        why += f" and a slow interpreter ({speed_ns:.0f} ns per probe step, above {SLOW_PYTHON_NS:g})"
-    return limit, why
-
-
 def host_rate(scenario_rate: float, requested: float | None, *, quiet: bool = False) -> float:
-    """The loop rate to run at: ``requested`` if given, else the scenario's capped for this host
-    (:func:`host_rate_limit`). The cap is announced on stderr unless ``quiet``.
+    """The loop rate to run at: ``requested`` if given, else the scenario's.
+
+    There is no cap by host any more: the stack's wake-up economy (observer batches, polled CAN,
+    event-driven drivers) holds the paper's 1 kHz on a 2-vCPU machine, and a run whose rig could
+    not keep up says so itself (its ``rig`` check makes it ``invalid``, exit status 3, with the
+    process that fell behind). ``quiet`` is kept for callers that passed it.
     """
     if requested is not None:
         if not 10 <= requested <= 20000:
@@ -173,14 +145,37 @@ def host_rate(scenario_rate: float, requested: float | None, *, quiet: bool = Fa
 
             raise ConfigError(f"expected a rate between 10 and 20000 Hz, found {requested:g}", field="--rate")
         return float(requested)
-    limit, why = host_rate_limit()
-    if limit is not None and scenario_rate > limit:
-        if not quiet:
-            print(f"hil run: this host has {why}; the whole stack holds {limit:g} Hz here, not "
-                  f"{scenario_rate:g} Hz (see BENCHMARKS.md): running at {limit:g} Hz. Pass --rate "
-                  f"{scenario_rate:g} to insist.", file=sys.stderr)
-        return limit
     return float(scenario_rate)
+
+
+class CpuSampler:
+    """CPU time of the stack's processes from ``/proc``, over a window of the run."""
+
+    def __init__(self, stack: Stack):
+        self.stack = stack
+        self._start: dict[str, float] = {}
+        self._t0 = 0.0
+
+    def _read(self) -> dict[str, float]:
+        tick = os.sysconf("SC_CLK_TCK")
+        out = {}
+        for name, proc in self.stack.procs.items():
+            try:
+                fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                out[name] = (int(fields[11]) + int(fields[12])) / tick
+            except (OSError, IndexError, ValueError):
+                continue
+        return out
+
+    def start(self) -> None:
+        self._start, self._t0 = self._read(), time.monotonic()
+
+    def percent(self) -> dict[str, float]:
+        """% of one core per process since :meth:`start` (processes that lived throughout)."""
+        end, elapsed = self._read(), time.monotonic() - self._t0
+        if not self._start or elapsed <= 0:
+            return {}
+        return {k: round(100 * (end[k] - self._start[k]) / elapsed, 1) for k in end if k in self._start}
 
 
 def free_port(preferred: int = 7447) -> int:
@@ -455,6 +450,8 @@ def execute(lp: LaunchPlan, stop: StopFlag, *, startup_timeout: float = 60.0, pr
             (lp.out_dir / "commands.sh").write_text("#!/bin/sh\n# the processes hil run started, in order\n"
                                                     + lp.commands() + "\n")
             rss_start = stack.rss_kib()
+            cpu = CpuSampler(stack)
+            cpu_started = False
             ready_ns = time.time_ns()
             if ready_ns > lp.t0_ns:
                 log.warning("the stack came up %.2f s after the scenario start t0; the recording covers the "
@@ -464,6 +461,9 @@ def execute(lp: LaunchPlan, stop: StopFlag, *, startup_timeout: float = 60.0, pr
             faulted = {f.target for f in faults}
             injected: list[dict[str, Any]] = []
             while time.time_ns() < finish_ns and not stop.is_set():
+                if not cpu_started and time.time_ns() >= lp.t0_ns:  # CPU over the scenario, not the start-up
+                    cpu.start()
+                    cpu_started = True
                 while pending and time.time_ns() >= lp.t0_ns + int(pending[0].at * 1e9):
                     fault = pending.pop(0)
                     stack.inject(fault, by_name[fault.target], lp.t0_ns)
@@ -483,8 +483,10 @@ def execute(lp: LaunchPlan, stop: StopFlag, *, startup_timeout: float = 60.0, pr
             if prog is not None:
                 prog.show(time.time_ns(), final=True)
             rss_end = stack.rss_kib()
+            cpu_percent = cpu.percent() if cpu_started else {}
             (lp.out_dir / "resources.json").write_text(json.dumps(
-                {"rss_kib_start": rss_start, "rss_kib_end": rss_end}, indent=1) + "\n")
+                {"rss_kib_start": rss_start, "rss_kib_end": rss_end, "cpu_percent": cpu_percent,
+                 "cpu_total_percent": round(sum(cpu_percent.values()), 1)}, indent=1) + "\n")
             # a restarted process may still be starting on a loaded machine: let it come up, so
             # that it stops through its signal handler instead of dying half-initialised
             restarted = {n for n in stack.restarts if n not in stack.injected}

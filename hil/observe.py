@@ -118,6 +118,10 @@ class ObserverStream:
         self.largest = 0
         self._next_flush = 0
         self._flush_lock = threading.Lock()
+        # the first encode of a batch type costs milliseconds (msgspec prepares it): not in a tick
+        encode_batch(ObserverBatch(producer=producer, host=self.host, seq=0, sent_ns=0,
+                                   messages=[("warm/up", 0, b"{}")], frames=[("warm", 0, 0, 0, 0, b"")],
+                                   totals={"warm/up": 1}))
 
     # -- observations (any thread) -------------------------------------------------------
 
@@ -221,4 +225,34 @@ def open_stream(zn: Any, producer: str, *, interval: float = FLUSH_INTERVAL_S, c
     samples = max(16, int(round(cache_s / interval)))
     pub = zn.batch_publisher(f"{OBSERVE_PREFIX}/{producer}", cache_samples=samples)
     zn.queryable(f"{CLOCK_PREFIX}/{producer}", clock_reply(producer))
-    return ObserverStream(producer, pub.put, interval=interval)
+    stream = ObserverStream(producer, pub.put, interval=interval)
+    # the first two puts of an advanced publisher cost milliseconds (measured: the second one
+    # about 8 ms): here, not in a control tick
+    stream.flush(force=True)
+    stream.flush(force=True)
+    return stream
+
+
+def subscribe_observed(zn: Any, callbacks: dict[str, Callable[[str, bytes, int], None]],
+                       producer: str = "*") -> Any:
+    """Follow observed channels live: ``callbacks[topic](topic, payload, log_ns)`` for every
+    message of those topics in the batches of ``producer`` (``*``: every process).
+
+    A plain subscription (no recovery): what a live view or a test needs. A batch that does not
+    decode is logged and skipped.
+    """
+    from hil.errors import DecodeError
+    from hil.messages import decode_batch
+
+    def on_batch(suffix: str, payload: bytes, _recv_ns: int) -> None:
+        try:
+            batch = decode_batch(payload)
+        except DecodeError as exc:
+            log.warning("%s: skipped a malformed observer batch: %s", suffix, exc)
+            return
+        for topic, log_ns, data in batch.messages:
+            cb = callbacks.get(topic)
+            if cb is not None:
+                cb(topic, data, log_ns)
+
+    return zn.subscribe(f"{OBSERVE_PREFIX}/{producer}", on_batch)

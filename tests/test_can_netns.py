@@ -32,6 +32,7 @@ SCRIPT = textwrap.dedent(r"""
     from hil.models.devices import load_device
     from hil.messages import LoopTiming, decode
     from hil.transport import ZenohNode, ZenohOptions
+    from hil.observe import subscribe_observed
 
     def die_with_parent():  # no orphaned device if this script is killed
         import ctypes
@@ -46,8 +47,9 @@ SCRIPT = textwrap.dedent(r"""
     router = ZenohNode(ZenohOptions(mode="router", connect=[], listen=[endpoint]), "test-router")
     alive, timing = set(), []
     router.watch_alive(lambda name, up: alive.add(name) if up else alive.discard(name))
-    router.subscribe("device/*/timing",
-                     lambda key, payload, _ns: timing.append((key, decode(LoopTiming, payload))))
+    # the devices' timing travels in their observer batches (hil.observe)
+    subscribe_observed(router, {t: lambda key, payload, _ns: timing.append((key, decode(LoopTiming, payload)))
+                                for t in ("device/master/timing", "device/slave/timing")})
     procs, logs = {}, {}
     logdir = tempfile.mkdtemp()
     try:

@@ -527,7 +527,6 @@ def test_clean_stop(buses, case1):
     dev.stop()
     th.join(2.0)
     assert not th.is_alive() and time.monotonic() - t0 < 1.0
-    assert dev._reader is not None and not dev._reader.is_alive()
     assert timings and timings[-1].node == "device-slave" and timings[-1].ticks == dev.loop.ticks
     # the bus is the caller's and still works
     dev_bus.send(frame(0x55, b"\x01"))

@@ -27,6 +27,7 @@ import pytest
 
 from hil.errors import ConfigError
 from hil.launcher import SLOW_PYTHON_NS
+from hil.observe import subscribe_observed
 from hil.messages import LoopTiming, MasterSample, RelayEvent, SlaveSample, decode, encode
 from hil.netem import NetemSampler, profile_from_mapping
 from hil.relay import (
@@ -266,8 +267,8 @@ def drive(endpoint: str, rig: str, n: int, *, settle: float, want_timing: bool =
                 run.timing.append(decode(LoopTiming, payload))
 
         rx.subscribe("link/*/rx", on_rx)
-        rx.subscribe("relay/events", on_event)
-        rx.subscribe("relay/timing", on_timing)
+        # the relay's events and timing travel in its observer batches
+        subscribe_observed(rx, {"relay/events": on_event, "relay/timing": on_timing}, "relay")
         deadline = time.monotonic() + 10
         while "relay" not in rx.alive_nodes(timeout=1.0):
             assert time.monotonic() < deadline, "the relay's liveliness token never appeared"
@@ -522,7 +523,7 @@ def test_relay_schedule_counts_from_the_run_start(router, tmp_path, how):
             with lock:
                 events.append(decode(RelayEvent, payload))
 
-        rx.subscribe("relay/events", on_event)
+        subscribe_observed(rx, {"relay/events": on_event}, "relay")
         start_pub = node.publisher("run/start", control=False)
         tx = node.publisher("link/m2s/tx").put
         deadline = time.monotonic() + 10

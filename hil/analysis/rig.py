@@ -123,7 +123,7 @@ class RigCheck:
                 text += (f", {p['stale_onsets']} stale onsets ({p['stale_explained']} by the network, "
                          f"{p['stale_during_faults']} after faults)")
             if name not in ("relay", "recorder") and (text or name in cpu):
-                lines.append(f"  {name:<14}{text.lstrip(', ')}{cpu.get(name, '')}")
+                lines.append(f"  {name:<14}{text.lstrip(', ')}{cpu.get(name, '') if text else cpu[name][2:]}")
         relay = "no relay events" if self.relay.get("unknown") else "applied-delay error p99 " + ", ".join(
             f"{d} {_ms(r['error_p99_ns'])} (max {_ms(r['error_max_ns'])})" for d, r in self.relay.items())
         r = self.recorder

@@ -20,8 +20,8 @@ def build() -> argparse.ArgumentParser:
     add_scenario_options(p)
     p.add_argument("--duration", type=float, help="run time in seconds (default: the scenario's)")
     p.add_argument("--rate", type=float,
-                   help="loop rate of both nodes in Hz (default: the scenario's, at most what this host holds: "
-                        "500 Hz on fewer than 4 CPUs, see BENCHMARKS.md)")
+                   help="loop rate of both nodes and drivers in Hz (default: the scenario's; a rig that cannot "
+                        "hold it makes the run invalid, exit status 3)")
     p.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<time>)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--print-commands", action="store_true", help="print the per-process commands and exit")

@@ -52,13 +52,14 @@ class LaunchError(HilError):
     exit_status = 1
 
 
-FAULT_ACTIONS = ("kill", "term", "restart")
+FAULT_ACTIONS = ("kill", "term", "restart", "stop", "cont")
 
 
 @dataclass(frozen=True)
 class Fault:
-    """A fault the launcher injects: ``kill`` (SIGKILL), ``term`` (SIGTERM) or ``restart`` a process
-    at ``at`` seconds of scenario time."""
+    """A fault the launcher injects: ``kill`` (SIGKILL), ``term`` (SIGTERM), ``restart``, or
+    ``stop`` (SIGSTOP: the process freezes, as a starved or swapped-out one would) and ``cont``
+    (SIGCONT) a process at ``at`` seconds of scenario time."""
 
     action: str
     target: str
@@ -288,6 +289,11 @@ class Stack:
             self.restarts[fault.target] = self.restarts.get(fault.target, 0) + 1
             log.warning("fault: restarted %s", fault.target)
             return
+        if fault.action in ("stop", "cont"):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGSTOP if fault.action == "stop" else signal.SIGCONT)
+                log.warning("fault: sent %s to %s", "SIGSTOP" if fault.action == "stop" else "SIGCONT", fault.target)
+            return
         if proc is not None and proc.poll() is None:
             self.injected.add(fault.target)
             proc.send_signal(signal.SIGKILL if fault.action == "kill" else signal.SIGTERM)
@@ -306,6 +312,7 @@ class Stack:
             if proc is None or name in self.exit_codes:
                 continue
             if proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)  # a process paused by a stop fault must hear SIGINT
                 proc.send_signal(signal.SIGINT)
                 try:
                     proc.wait(timeout)
@@ -458,7 +465,7 @@ def execute(lp: LaunchPlan, stop: StopFlag, *, startup_timeout: float = 60.0, pr
                             "scenario from then on", (ready_ns - lp.t0_ns) / 1e9)
             finish_ns = lp.t0_ns + int(lp.duration * 1e9)
             pending = sorted(faults, key=lambda f: f.at)
-            faulted = {f.target for f in faults}
+            faulted = {f.target for f in faults if f.action not in ("stop", "cont")}
             injected: list[dict[str, Any]] = []
             while time.time_ns() < finish_ns and not stop.is_set():
                 if not cpu_started and time.time_ns() >= lp.t0_ns:  # CPU over the scenario, not the start-up

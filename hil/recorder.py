@@ -92,13 +92,14 @@ class ProducerState:
     totals: dict[str, int] = field(default_factory=dict)  # the producer's own counts, this incarnation
     lost_before: dict[str, int] = field(default_factory=dict)  # losses of earlier incarnations
     overflow: int = 0
+    before_first: dict[str, int] = field(default_factory=dict)  # sent before the first batch received
     offset_ns: int = 0  # subtracted from its log times (another host only)
     lags: list[int] = field(default_factory=list)  # recorder receive time - oldest observation, per batch
 
     def lost(self) -> dict[str, int]:
         out = dict(self.lost_before)
         for topic, n in self.totals.items():
-            d = n - self.received.get(topic, 0)
+            d = n - self.received.get(topic, 0) - self.before_first.get(topic, 0)
             if d > 0:
                 out[topic] = out.get(topic, 0) + d
         return out
@@ -252,6 +253,14 @@ class Recorder:
         st = self.producers.get(batch.producer)
         if st is None:
             st = self.producers[batch.producer] = ProducerState(host=batch.host)
+            # what the producer sent before the recorder ever heard from it (normally nothing: the
+            # recorder fetches a late publisher's cache) is stated apart, not as a loss in the run
+            inside: dict[str, int] = {}
+            for topic, _, _ in batch.messages:
+                inside[topic] = inside.get(topic, 0) + 1
+            for f in batch.frames:
+                inside[f"can/{f[0]}/raw"] = inside.get(f"can/{f[0]}/raw", 0) + 1
+            st.before_first = {t: n - inside.get(t, 0) for t, n in batch.totals.items() if n > inside.get(t, 0)}
             log.info("observer batches from %s (host %s)", batch.producer,
                      "this one" if batch.host == self.host else batch.host)
         expected = st.next_seq
@@ -259,7 +268,7 @@ class Recorder:
             # the producer restarted: its sequence and totals begin again
             st.restarts += 1
             st.lost_before = st.lost()
-            st.received, st.totals = {}, {}
+            st.received, st.totals, st.before_first = {}, {}, {}
             st.next_seq = 1
         elif expected is not None and batch.seq < expected:
             st.late_batches += 1
@@ -450,6 +459,7 @@ class Recorder:
                 "host": st.host, "same_host": st.host == self.host, "batches": st.batches,
                 "missed_batches": st.missed_batches, "late_batches": st.late_batches, "restarts": st.restarts,
                 "lost_messages": sum(lost.values()), "lost_by_topic": lost, "overflow": st.overflow,
+                "before_first_batch": st.before_first,
                 "lag_p50_ns": float(np.percentile(lag, 50)), "lag_p99_ns": float(np.percentile(lag, 99)),
                 "lag_max_ns": float(lag.max()), "clock_offset_ns": (min(self._clock[name])[1]
                                                                     if self._clock.get(name) else None),

@@ -180,6 +180,7 @@ class ZenohNode:
                                    replies_config=zext.RepliesConfig(congestion_control=z.CongestionControl.DROP,
                                                                      priority=z.Priority.DATA_LOW)),
             sample_miss_detection=zext.MissDetectionConfig(heartbeat=0.5),
+            publisher_detection=True,  # a subscriber that comes late fetches the cache (history)
         )
         self._declared.append(pub)
         return pub
@@ -204,6 +205,7 @@ class ZenohNode:
                 log.exception("batch subscriber callback for %s failed", suffix)
 
         sub = zext.declare_advanced_subscriber(self.session, self.key(suffix), on_sample,
+                                               history=zext.HistoryConfig(detect_late_publishers=True),
                                                recovery=zext.RecoveryConfig(heartbeat=True))
         if on_miss is not None:
             def miss(m: Any) -> None:

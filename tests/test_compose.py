@@ -265,15 +265,15 @@ def test_every_service_runs_the_process_cli():
     conductor = _expanded(services["conductor"]["command"])
     assert conductor[:4] == ["python", "-m", "hil.compose", "conductor"]
 
-    # the devices and the recorder agree on the site buses with the nodes
+    # the devices agree on the site buses with the nodes; the recorder opens no bus (the nodes
+    # send their buses' frames in their observer batches)
     def opt(name, flag):
         argv = services[name]["command"]
         return argv[argv.index(flag) + 1]
 
-    assert (
-        opt("device-master", "--can") == opt("master", "--can") == opt("recorder", "--can-master")
-    )
-    assert opt("device-slave", "--can") == opt("slave", "--can") == opt("recorder", "--can-slave")
+    assert opt("device-master", "--can") == opt("master", "--can")
+    assert opt("device-slave", "--can") == opt("slave", "--can")
+    assert "--can-master" not in services["recorder"]["command"]
     assert opt("device-master", "--can") != opt("device-slave", "--can")
     assert {services[n]["environment"]["HIL_ALLOW_MULTICAST"] for n in services} == {"1"}
 

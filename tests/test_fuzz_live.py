@@ -2,8 +2,8 @@
 
 One script runs inside a private network namespace (``hil.netns.wrap``): it starts
 ``hil run scenarios/paper_case2.yaml --duration 12`` in the background, connects a second Zenoh
-client to the run's router, waits until both nodes are up, and then publishes, at twice the loop
-rate (1 kHz at 500 Hz) on each of ``<rig>/link/m2s/rx`` and ``<rig>/link/s2m/rx`` for up to 6 s
+client to the run's router, waits until both nodes are up, and then publishes, at the loop
+rate (1 kHz) on each of ``<rig>/link/m2s/rx`` and ``<rig>/link/s2m/rx`` for up to 6 s
 (at most 5000 each), random bytes, NaN and
 infinite values (JSON ``NaN``, ``Infinity``, ``1e999``), wrong schemas, missing and extra
 fields, negative and overflowing sequence numbers, and replays of samples the nodes already
@@ -34,7 +34,7 @@ from hil.launcher import host_rate
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.netns
 LIMIT = 8.0  # N m, both motors (below the drivers' 18 N m, so it is the controllers' limit that binds)
-PACE = 2 * host_rate(1000.0, None, quiet=True)  # garbage per key per second: twice the loop rate
+PACE = host_rate(1000.0, None, quiet=True)  # garbage per key per second: one per loop tick
 
 SCRIPT = textwrap.dedent(r"""
     import json, os, random, signal, subprocess, sys, threading, time

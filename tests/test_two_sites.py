@@ -7,8 +7,10 @@ inside it); the test removes them afterwards, also on failure. The master site r
 the master; the slave site its router (``site-slave-router.json5``, which connects to the master
 site's), the slave's device and the slave. Every node is a client of its own site's router. The
 scenario start t0 is agreed beforehand and given to both devices and to the conductor, as two
-hosts with synchronised clocks would do. The recording must hold both sites' channels without
-gaps and a stable verdict.
+hosts with synchronised clocks would do. The recording must hold both sites' channels, both
+sites' CAN buses included (the slave node sends its bus's frames in its observer batches across
+the link), without gaps and lost messages, the recorder's estimate of each producer's clock
+offset, and a stable verdict.
 """
 
 from __future__ import annotations
@@ -36,8 +38,12 @@ STARTUP = 8.0
 CAN_M = "udp_multicast:239.74.0.1:43101"
 CAN_S = "udp_multicast:239.74.0.2:43102"
 LOCAL = ["--connect", "tcp/127.0.0.1:7447"]
-RATE = host_rate(500.0, None, quiet=True)  # what this host holds (500 Hz, 250 on a slow one)
+RATE = host_rate(1000.0, None, quiet=True)  # the paper's 1 kHz
 SCEN = ["--scenario", SCENARIO, "--set", f"rate={RATE:g}"]
+
+
+def counts_of(rec, topic: str) -> int:
+    return json.loads(rec.metadata()["hil.recorder"]["channels"])[topic]["messages"]
 
 
 def _netns_ok() -> tuple[bool, str]:
@@ -159,8 +165,6 @@ def test_two_sites_across_a_veth_link(sites, tmp_path):
                 "-o",
                 str(rec),
                 *SCEN,
-                "--can-master",
-                CAN_M,
                 "--meta",
                 f"duration_s={DURATION}",
                 *LOCAL,
@@ -250,8 +254,22 @@ def test_two_sites_across_a_veth_link(sites, tmp_path):
             "run/start",
             "can/master/motor_reply",
             "can/master/force",
+            "can/slave/raw",
+            "can/slave/motor_command",
+            "can/slave/motor_reply",
+            "can/slave/force",
+            "recorder/clock",
         }
         assert both_sites <= topics, both_sites - topics
+        meta = r.metadata()["hil.recorder"]
+        assert int(meta["lost_messages"]) == 0, meta["lost_by_topic"]
+        # the slave site's bus: a command and a reply per tick (the node polls its driver every tick)
+        assert counts_of(r, "can/slave/motor_command") > 0.7 * RATE * DURATION
+        clock = r.table("recorder/clock", ["producer", "offset_ns", "rtt_ns", "same_host"])
+        slave = clock["producer"] == "slave"
+        assert slave.any() and clock["same_host"][slave].all()  # two namespaces of one kernel: one clock
+        # estimated, not assumed: within its own round trip of the truth (0 here)
+        assert np.all(np.abs(clock["offset_ns"][slave]) <= clock["rtt_ns"][slave] / 2 + 1_000_000)
         counts = json.loads(r.metadata()["hil.recorder"]["channels"])
         for topic in (
             "link/m2s/tx",

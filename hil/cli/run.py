@@ -36,8 +36,9 @@ def build() -> argparse.ArgumentParser:
                         "(default 4)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no live status line")
     p.add_argument("--fault", action="append", default=[], metavar="ACTION:PROCESS@SECONDS",
-                   help="inject a fault at a scenario time: kill (SIGKILL), term (SIGTERM) or restart a process, "
-                        "e.g. --fault kill:relay@5 --fault restart:relay@7 (repeatable)")
+                   help="inject a fault at a scenario time: kill (SIGKILL), term (SIGTERM), restart, stop "
+                        "(SIGSTOP) or cont (SIGCONT) a process, e.g. --fault kill:relay@5 --fault restart:relay@7 "
+                        "or --fault stop:recorder@4 --fault cont:recorder@7 (repeatable)")
     return p
 
 
@@ -92,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag().install()
     started = time.perf_counter()
     codes = launcher.execute(lp, stop, progress=args.progress, t0_margin=args.startup, faults=faults)
-    killed = {f.target for f in faults if f.action != "restart"} - {f.target for f in faults if f.action == "restart"}
+    killed = ({f.target for f in faults if f.action in ("kill", "term")}
+              - {f.target for f in faults if f.action == "restart"})
     failed = {n: c for n, c in codes.items() if c != 0 and n not in killed}
     summary = summary_from_recording(lp.recording, scen, wall_s=time.perf_counter() - started, duration=duration)
     summary["source"] = "hil run"

@@ -1,0 +1,243 @@
+"""Observer batches: the codec, the producer's stream, the recorder's loss accounting, and on the
+running stack that a paused recorder disturbs no control sample and that an overloaded rig says
+``invalid`` instead of blaming the controller.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hil import netns
+from hil.errors import DecodeError
+from hil.messages import MasterTelemetry, ObserverBatch, decode_batch, encode, encode_batch
+from hil.observe import ObserverStream
+
+ROOT = Path(__file__).resolve().parents[1]
+
+topics = st.sampled_from(["master/telemetry", "slave/timing", "link/m2s/rx", "x/" + "y" * 100])
+messages = st.lists(st.tuples(topics, st.integers(0, 2**63 - 1), st.binary(max_size=300)), max_size=40)
+frames = st.lists(st.tuples(st.sampled_from(["master", "slave"]), st.integers(0, 2**63 - 1),
+                            st.integers(0, 2**63 - 1), st.integers(0, 0x1FFFFFFF), st.integers(0, 15),
+                            st.binary(max_size=64)), max_size=40)
+
+
+@settings(max_examples=200, deadline=None)
+@given(messages=messages, frames=frames, seq=st.integers(0, 2**63 - 1))
+def test_batch_round_trip(messages, frames, seq):
+    batch = ObserverBatch(producer="relay", host="h", seq=seq, sent_ns=seq, messages=messages, frames=frames,
+                          totals={"master/telemetry": len(messages)}, overflow=3)
+    assert decode_batch(encode_batch(batch)) == batch
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=200))
+def test_garbage_is_a_decode_error_never_a_crash(data):
+    try:
+        decode_batch(data)
+    except DecodeError:
+        pass
+
+
+def test_batch_validation_rejects_out_of_range_fields():
+    good = ObserverBatch(producer="master", host="h", seq=0, sent_ns=1, frames=[("master", 1, 1, 0x7FF, 0, b"")])
+    encode_batch(good)
+    for bad in (good.__class__(producer="", host="h", seq=0, sent_ns=1),
+                good.__class__(producer="a/b", host="h", seq=0, sent_ns=1),
+                good.__class__(producer="m", host="h", seq=-1, sent_ns=1),
+                good.__class__(producer="m", host="h", seq=0, sent_ns=1,
+                               frames=[("master", 1, 1, 0x20000000, 0, b"")]),
+                good.__class__(producer="m", host="h", seq=0, sent_ns=1, frames=[("master", 1, 1, 1, 16, b"")])):
+        with pytest.raises(DecodeError):
+            decode_batch(encode_batch(bad))
+
+
+class FakeMsg:
+    def __init__(self, fid, data, timestamp=0.0, ext=False):
+        self.arbitration_id, self.data, self.timestamp = fid, data, timestamp
+        self.is_extended_id, self.is_error_frame, self.is_remote_frame, self.is_fd = ext, False, False, False
+
+
+def test_stream_flushes_once_per_interval_with_running_totals():
+    sent = []
+    s = ObserverStream("master", sent.append, interval=0.02, clock=lambda: 0)
+    t = 10_000_000_000
+    n_puts = 0
+    for k in range(100):  # 100 ticks of 1 ms: a batch at k = 0, 20, 40, 60, 80
+        s.message("master/telemetry", t + k * 1_000_000, b"{}")
+        if k % 2 == 0:
+            s.frame("master", t + k * 1_000_000, FakeMsg(0x01, b"\x00" * 8, timestamp=(t + k * 1_000_000) / 1e9))
+        n_puts += s.flush(t + k * 1_000_000)
+    assert n_puts == 5 and len(sent) == 5
+    batches = [decode_batch(b) for b in sent]
+    assert [b.seq for b in batches] == [0, 1, 2, 3, 4]
+    assert [len(b.messages) for b in batches] == [1, 20, 20, 20, 20]
+    assert batches[-1].totals == {"master/telemetry": 81, "can/master/raw": 41}
+    assert batches[2].frames[0][3] == 0x01 and batches[2].frames[0][5] == b"\x00" * 8
+    s.close()
+    last = decode_batch(sent[-1])
+    assert last.totals == {"master/telemetry": 100, "can/master/raw": 50} and len(last.messages) == 19
+
+
+def test_stream_counts_what_it_had_to_discard():
+    sent = []
+    s = ObserverStream("slave", sent.append, max_pending=10, clock=lambda: 0)
+    for k in range(25):
+        s.message("slave/telemetry", k, b"{}")
+    s.flush(1, force=True)
+    b = decode_batch(sent[-1])
+    assert len(b.messages) == 10 and b.overflow == 15
+
+
+def _recorder(tmp_path):
+    from hil.recorder import Recorder, RecorderOptions
+    from hil.transport import ZenohOptions
+
+    return Recorder(RecorderOptions(output=tmp_path / "r.mcap", zenoh=ZenohOptions()))
+
+
+def _batch(seq, first, n, *, producer="master"):
+    msgs = [("master/telemetry", 1_000 + i, encode(MasterTelemetry(stamp_ns=1_000 + i, seq=i, f_h=0, f_r=0, u_m=0,
+                                                                   x_m=0, v_m=0, error=0)))
+            for i in range(first, first + n)]
+    return encode_batch(ObserverBatch(producer=producer, host="h", seq=seq, sent_ns=1, messages=msgs,
+                                      totals={"master/telemetry": first + n}))
+
+
+def test_recorder_states_exactly_what_it_lost(tmp_path):
+    from hil.recording import open_recording
+
+    rec = _recorder(tmp_path)
+    rec.on_batch("observe/master", _batch(0, 0, 20), 10_000)
+    rec.on_batch("observe/master", _batch(1, 20, 20), 20_000)
+    # batches 2 and 3 (40 messages) never arrive
+    rec.on_batch("observe/master", _batch(4, 80, 20), 50_000)
+    rec.close()
+    with open_recording(tmp_path / "r.mcap") as r:
+        meta = r.metadata()["hil.recorder"]
+        assert int(meta["lost_messages"]) == 40
+        assert json.loads(meta["lost_by_topic"]) == {"master/telemetry": 40}
+        obs = json.loads(meta["observers"])["master"]
+        assert obs["missed_batches"] == 2 and obs["batches"] == 3
+        counts = json.loads(meta["channels"])["master/telemetry"]
+        assert counts["messages"] == 60 and counts["missing"] == 40 and counts["seq_gaps"] == 1
+        tab = r.table("master/telemetry", ["seq"])
+        assert tab["seq"].tolist() == list(range(40)) + list(range(80, 100))
+        assert tab["log_time_ns"].tolist() == [1_000 + i for i in list(range(40)) + list(range(80, 100))]
+
+
+def test_recorder_handles_a_producer_restart(tmp_path):
+    from hil.recording import open_recording
+
+    rec = _recorder(tmp_path)
+    rec.on_batch("observe/master", _batch(0, 0, 20), 10_000)
+    rec.on_batch("observe/master", _batch(1, 20, 20), 20_000)
+    rec.on_batch("observe/master", _batch(0, 0, 10), 30_000)  # a new process: seq and totals begin again
+    rec.on_batch("observe/master", _batch(1, 10, 10), 40_000)
+    rec.close()
+    with open_recording(tmp_path / "r.mcap") as r:
+        meta = r.metadata()["hil.recorder"]
+        assert int(meta["lost_messages"]) == 0
+        assert json.loads(meta["observers"])["master"]["restarts"] == 1
+        assert r.count("master/telemetry") == 60
+
+
+def test_recorder_keeps_a_malformed_batch_out(tmp_path):
+    rec = _recorder(tmp_path)
+    rec.on_batch("observe/master", b"\x93garbage", 1)
+    rec.close()
+    assert rec.malformed_batches == 1 and not rec.producers
+
+
+# --- on the running stack ------------------------------------------------------------------------
+
+stack = pytest.mark.skipif(not netns.available()[0], reason=f"no private network namespace: {netns.available()[1]}")
+
+
+def hil_run(out: Path, *args: str, duration: float, prefix: tuple[str, ...] = (), timeout: float = 240):
+    cmd = [*prefix, sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration", f"{duration:g}",
+           "--out", str(out), "--json", "--no-progress", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+def window_stats(rec, t0_ns: int, lo: float, hi: float):
+    """Overruns of the nodes and devices and the relay's p99 applied-delay error, inside
+    ``[lo, hi)`` s of scenario time and outside it (per second, so the two compare)."""
+    out = {}
+    for topic in ("master/timing", "slave/timing", "device/master/timing", "device/slave/timing"):
+        tb = rec.table(topic, ["stamp_ns", "overruns_window"])
+        t = (tb["stamp_ns"] - t0_ns) / 1e9
+        keep = t > 1.0  # past the start-up
+        inside = keep & (t >= lo) & (t < hi + 1.0)  # a window report covers the second before it
+        out[topic] = (float(tb["overruns_window"][inside].sum()), float(tb["overruns_window"][keep & ~inside].sum()))
+    ev = rec.table("relay/events", ["t_in_ns", "t_out_ns", "delay_ns", "dropped"])
+    ok = ~ev["dropped"].astype(bool)
+    t = (ev["t_in_ns"][ok] - t0_ns) / 1e9
+    err = (ev["t_out_ns"][ok].astype(float) - ev["t_in_ns"][ok] - ev["delay_ns"][ok]) / 1e3
+    inside = (t >= lo) & (t < hi)
+    later = t >= hi + 0.5
+    out["relay_p99_us"] = (float(np.percentile(err[inside], 99)), float(np.percentile(err[later], 99)))
+    return out
+
+
+@stack
+def test_a_paused_recorder_delays_no_control_sample(tmp_path):
+    """SIGSTOP the recorder for 3 s of a 1 kHz run, then SIGCONT: the control path does not notice,
+    and the recording is complete (recovered from the producers' caches) or says what it lost."""
+    from hil.recording import open_recording
+
+    out = tmp_path / "paused"
+    proc = hil_run(out, "--fault", "stop:recorder@5", "--fault", "cont:recorder@8", duration=14)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout)
+    assert summary["rig"]["status"] == "valid", summary["rig"]
+    assert summary["verdict"] == "stable"
+    with open_recording(out / "run.mcap") as rec:
+        meta = rec.metadata()["hil.recorder"]
+        t0 = int(rec.table("run/start", ["t0_ns"])["t0_ns"][0])
+        stats = window_stats(rec, t0, 5.0, 8.0)
+        counts = json.loads(meta["channels"])
+        lost = json.loads(meta["lost_by_topic"])
+        for topic in ("master/telemetry", "slave/telemetry", "link/m2s/tx", "link/s2m/tx"):
+            # every gap in a channel's own sequence numbers is a loss the recorder stated
+            assert counts[topic]["missing"] == lost.get(topic, 0), (topic, counts[topic], lost)
+        # the 3 s pause is in the recording: about 3000 telemetry messages of each node in it
+        tel = rec.table("master/telemetry", ["stamp_ns"])
+        t = (tel["stamp_ns"] - t0) / 1e9
+        assert np.sum((t >= 5.0) & (t < 8.0)) + lost.get("master/telemetry", 0) >= 0.95 * 3000
+        assert int(meta["lost_messages"]) == sum(lost.values())
+        for topic in ("master/timing", "slave/timing", "device/master/timing", "device/slave/timing"):
+            inside, outside = stats[topic]
+            # 3 s (4 reports) in the pause against about 8 s outside: no more overruns per second inside
+            assert inside <= 5 + 4 / 8 * outside * 1.5, (topic, stats)
+        p99_in, p99_after = stats["relay_p99_us"]
+        assert p99_in <= max(2 * p99_after, 300.0), stats
+        last = {topic: list(rec.messages(topic))[-1].message for topic in ("master/timing", "slave/timing")}
+        assert last["master/timing"].rx.stale_events == 0 and last["slave/timing"].rx.stale_events == 0
+
+
+@stack
+@pytest.mark.skipif(shutil.which("taskset") is None, reason="needs taskset (util-linux)")
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs to pin the stack to one of them")
+def test_an_overloaded_rig_is_invalid_not_unstable(tmp_path):
+    """The whole stack pinned to one CPU cannot hold 1 kHz: the run must say ``invalid`` (exit
+    status 3) and name who fell behind; it must not call the (stable) controller unstable."""
+    out = tmp_path / "pinned"
+    proc = hil_run(out, duration=10, prefix=("taskset", "-c", "0"))
+    assert proc.returncode == 3, (proc.returncode, proc.stderr[-3000:])
+    summary = json.loads(proc.stdout)
+    assert summary["verdict"] == "invalid"
+    assert summary["rig"]["status"] == "invalid" and summary["rig"]["behind"], summary["rig"]
+    assert "growth_rate" not in summary and "oscillation_ratio" not in summary
+    text = json.dumps(summary)
+    assert '"stable"' not in text and '"unstable"' not in text
+    assert "invalid run" in proc.stderr

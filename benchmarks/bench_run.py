@@ -1,27 +1,31 @@
-"""Timing of the whole HIL stack: loop periods, overruns, CPU per process, relay accuracy, overhead.
+"""Timing of the whole HIL stack: Zenoh traffic per tick, CPU, loop periods, relay accuracy, recorder.
 
-    .venv/bin/python benchmarks/bench_run.py [--duration 30] [--rate 1000] [--profile zero]
+    .venv/bin/python benchmarks/bench_run.py [--rates 1000,500] [--duration 30] [--profile zero]
 
-Runs ``hil run`` (inside its private network namespace) for ``--duration`` seconds with both
-network directions set to ``--profile`` (``zero`` by default, so the stack's own one-way
-overhead shows), and meanwhile:
+For each rate (in one invocation, so the figures compare on the same machine state) it runs
+``hil run`` (inside its private network namespace) for ``--duration`` seconds with both network
+directions set to ``--profile`` (``zero`` by default, so the stack's own overhead shows), and
+meanwhile pings raw Zenoh through the same router (two sessions of a helper process, 1 kHz): the
+cost and latency of one plain put and delivery, measured in the same run. Then it reads:
 
-* samples each process's CPU time from ``/proc`` over the middle of the run;
-* publishes a 1 kHz ping on ``<rig>/bench/ping`` through the same router, which the recorder
-  records like any key: the ping's log time minus its stamp is raw Zenoh pub/sub latency
-  (publisher -> router -> subscriber), measured in the same run as the stack's
-  ``link/m2s/rx`` (master -> router -> relay -> router -> subscriber).
+* the Zenoh messages every process put and was delivered, *counted* (each process logs its
+  counts at exit: ``zenoh traffic of ...``), per control tick, split into the control path
+  (``link/*``) and everything else;
+* CPU per process over the scenario (the launcher's ``resources.json``), and the stack's CPU per
+  tick as a multiple of the raw ping's (``raw_cpu_us`` per put + delivery, measured in the same run);
+* per-node loop period p50/p99 (median window) and overruns, from the timing channels;
+* the relay's applied-delay error from its events, the one-way latency master -> relay -> slave
+  against raw Zenoh, and the recorder's lag and loss from its metadata.
 
-Then it reads the recording: per-node loop period p50/p99/max and overruns from the timing
-channels, the relay's applied-delay error (t_out - t_in - delay) from its events, and the two
-latencies. Results are written down in BENCHMARKS.md.
+Results are written down in BENCHMARKS.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
+import re
+import resource
 import shlex
 import subprocess
 import sys
@@ -33,125 +37,168 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+PROCESSES = ("router", "recorder", "relay", "master", "slave", "device-master", "device-slave")
 
 
-def ping_and_sample(duration: float, result: dict) -> None:
-    """Inside the namespace: ping through the router and sample the processes' CPU."""
+def ping(duration: float, result: dict) -> None:
+    """Inside the namespace: raw Zenoh pub/sub through the run's router, two sessions, 1 kHz."""
     from hil.transport import ZenohNode, ZenohOptions
 
-    time.sleep(12.0)  # the stack is up by then
-    procs = {}
-    for pid in os.listdir("/proc"):
-        if pid.isdigit():
-            try:
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            words = [c.decode(errors="replace") for c in cmd if c]
-            if len(words) > 2 and words[1].endswith("/hil") and words[2] != "run":
-                name = words[2] if words[2] != "device" else f"device-{words[words.index('--role') + 1]}"
-                procs[pid] = name
-
-    def cpu() -> dict[str, float]:
-        out = {}
-        for pid, name in procs.items():
-            try:
-                f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-                out[name] = (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
-            except OSError:
-                pass
-        return out
-
+    time.sleep(10.0)  # the stack is up by then
     lat: list[int] = []
-    with ZenohNode(ZenohOptions(connect=["tcp/127.0.0.1:7447"]), "bench") as zn:
-        zn.subscribe("bench/ping", lambda _s, payload, recv: lat.append(recv - json.loads(payload)["stamp_ns"]))
-        pub = zn.publisher("bench/ping", control=True)
+    opts = ZenohOptions(connect=["tcp/127.0.0.1:7447"], rig="bench")
+    with ZenohNode(opts, "bench-sub") as sub, ZenohNode(opts, "bench-pub") as pub_node:
+        sub.subscribe("ping", lambda _s, payload, recv: lat.append(recv - int(payload)))
+        pub = pub_node.publisher("ping", control=True)
         time.sleep(0.5)
-        c0, t0 = cpu(), time.monotonic()
-        n = 0
-        end = t0 + max(1.0, duration - 16.0)
+        n, r0, t0 = 0, resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
+        end = t0 + max(1.0, duration - 14.0)
         while time.monotonic() < end:
-            pub.put(json.dumps({"seq": n, "stamp_ns": time.time_ns()}).encode())
+            pub.put(str(time.time_ns()).encode())
             n += 1
             time.sleep(0.001)
-        c1, t1 = cpu(), time.monotonic()
-    result["cpu_percent"] = {k: 100 * (c1[k] - c0[k]) / (t1 - t0) for k in c1 if k in c0}
+        r1, elapsed = resource.getrusage(resource.RUSAGE_SELF), time.monotonic() - t0
+        time.sleep(0.2)
+    cpu = (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
+    result["raw_cpu_us_per_ping"] = 1e6 * cpu / max(1, n)  # put + delivery, sleeps included
     result["raw_zenoh_us"] = [float(np.percentile(lat, 50)) / 1e3, float(np.percentile(lat, 99)) / 1e3]
+    result["pings"] = n
+    result["ping_s"] = elapsed
 
 
-def run_stack(args) -> Path:
-    out = Path(tempfile.mkdtemp(prefix="hil-bench-")) / "run"
+def run_stack(rate: float, args) -> Path:
+    out = Path(tempfile.mkdtemp(prefix=f"hil-bench-{rate:g}-")) / "run"
     cmd = [sys.executable, "-m", "hil", "run", args.scenario, "--duration", str(args.duration), "--rate",
-           str(args.rate), "--out", str(out), "--no-progress", "--set", f"network.forward={args.profile}",
+           f"{rate:g}", "--out", str(out), "--no-progress", "--set", f"network.forward={args.profile}",
            "--set", f"network.backward={args.profile}", "--json"]
     bench = [sys.executable, __file__, "--inside", "--duration", str(args.duration)]
     from hil import netns
 
     script = (f"{shlex.join(bench)} > {shlex.quote(str(out.parent / 'bench.json'))} & "
               f"{shlex.join(cmd)} > {shlex.quote(str(out.parent / 'summary.json'))}; wait")
-    subprocess.run(netns.wrap(["sh", "-c", script]), check=True, cwd=ROOT)
+    subprocess.run(netns.wrap(["sh", "-c", script]), check=False, cwd=ROOT)
     return out
 
 
-def report(out: Path, rate: float) -> None:
+TRAFFIC = re.compile(r"zenoh traffic of (\S+): (\{.*\})")
+
+
+def traffic(out: Path) -> dict[str, dict]:
+    found = {}
+    for name in PROCESSES:
+        path = out / "logs" / f"{name}.log"
+        if not path.is_file():
+            continue
+        for line in path.read_text(errors="replace").splitlines():
+            m = TRAFFIC.search(line)
+            if m:
+                found[name] = json.loads(m.group(2))
+    return found
+
+
+def report(out: Path, rate: float, duration: float) -> dict:
     from hil.recording import open_recording
 
     extra = json.loads((out.parent / "bench.json").read_text() or "{}")
+    res = json.loads((out / "resources.json").read_text())
+    summary = json.loads((out.parent / "summary.json").read_text() or "{}")
+    row: dict = {"rate": rate, "verdict": summary.get("verdict"), "rig": summary.get("rig", {}).get("status")}
     with open_recording(out / "run.mcap") as rec:
-        print(f"recording {out / 'run.mcap'}: {rec.message_count} messages")
-        print(f"\nloop timing at {rate:g} Hz (windows of ~1 s, medians over the run; max is the worst window)")
-        print(f"  {'node':14s} {'p50 us':>8s} {'p99 us':>8s} {'max us':>9s} {'overruns':>9s} {'ticks':>7s}")
+        ticks = 0
         for topic in ("master/timing", "slave/timing", "device/master/timing", "device/slave/timing"):
-            tb = rec.table(topic, ["ticks", "period_p50_ns", "period_p99_ns", "period_max_ns", "overruns"])
+            tb = rec.table(topic, ["ticks", "period_p50_ns", "period_p99_ns", "overruns"])
             if not tb["ticks"].size:
                 continue
-            print(f"  {topic.rsplit('/', 1)[0]:14s} {np.median(tb['period_p50_ns']) / 1e3:8.0f} "
-                  f"{np.median(tb['period_p99_ns']) / 1e3:8.0f} {np.max(tb['period_max_ns']) / 1e3:9.0f} "
-                  f"{int(tb['overruns'][-1]):9d} {int(tb['ticks'][-1]):7d}")
+            name = topic.rsplit("/", 1)[0].replace("/", "-")
+            n = int(tb["ticks"][-1])
+            ticks = max(ticks, n) if name == "master" else ticks
+            row[name] = {"p50_us": float(np.median(tb["period_p50_ns"])) / 1e3,
+                         "p99_us": float(np.median(tb["period_p99_ns"])) / 1e3,
+                         "overruns": int(tb["overruns"][-1]), "ticks": n,
+                         "overrun_pct": 100.0 * int(tb["overruns"][-1]) / max(1, n)}
         ev = rec.table("relay/events", ["t_in_ns", "t_out_ns", "delay_ns", "dropped"])
-        ok = ~ev["dropped"] & np.isfinite(ev["t_out_ns"])
-        err = (ev["t_out_ns"][ok] - ev["t_in_ns"][ok] - ev["delay_ns"][ok]) / 1e3
-        print(f"\nrelay applied-delay error: p50 {np.percentile(err, 50):.0f} us, p99 {np.percentile(err, 99):.0f} us,"
-              f" max {err.max():.0f} us over {err.size} packets")
+        ok = ~ev["dropped"].astype(bool)
+        err = (ev["t_out_ns"][ok].astype(float) - ev["t_in_ns"][ok] - ev["delay_ns"][ok]) / 1e3
+        row["relay_error_us"] = [float(np.percentile(err, 50)), float(np.percentile(err, 99))]
         tx = rec.table("link/m2s/tx", ["seq", "stamp_ns"])
-        sl = rec.table("slave/telemetry", ["stamp_ns", "rx_seq", "rx_age_ns"])
+        rx = rec.table("link/m2s/rx", ["seq"])
         stamp = dict(zip(tx["seq"].astype(np.int64).tolist(), tx["stamp_ns"].astype(np.int64).tolist(), strict=True))
-        seqs = sl["rx_seq"].astype(np.int64)
-        fresh = np.flatnonzero(np.diff(seqs, prepend=-2) != 0)
-        stack = np.array([sl["stamp_ns"][i] - sl["rx_age_ns"][i] - stamp[int(seqs[i])] for i in fresh
-                          if int(seqs[i]) in stamp and np.isfinite(sl["rx_age_ns"][i])]) / 1e3
-        rec_lag = (rec.table("link/m2s/rx", [])["log_time_ns"] - rec.table("link/m2s/rx", [])["publish_time_ns"]) / 1e3
-        print(f"one-way latency master -> router -> relay -> router -> slave: median {np.median(stack):.0f} us, "
-              f"p99 {np.percentile(stack, 99):.0f} us")
-        if "raw_zenoh_us" in extra:
-            raw50, raw99 = extra["raw_zenoh_us"]
-            print(f"raw Zenoh pub/sub through the same router, same run: median {raw50:.0f} us, p99 {raw99:.0f} us; "
-                  f"stack overhead {np.median(stack) - raw50:.0f} us at the median")
-        print(f"recorder lag (receive time - sender stamp of link/m2s/rx): median {np.median(rec_lag) / 1e3:.1f} ms")
-    if "cpu_percent" in extra:
-        print("\nCPU per process over the middle of the run (% of one core):")
-        for name, pct in sorted(extra["cpu_percent"].items(), key=lambda kv: -kv[1]):
-            print(f"  {name:14s} {pct:5.1f}")
-        print(f"  {'total':14s} {sum(extra['cpu_percent'].values()):5.1f}")
+        one_way = np.array([t - stamp[s] for s, t in zip(rx["seq"].astype(np.int64).tolist(),
+                                                          rx["log_time_ns"].astype(np.int64).tolist(), strict=True)
+                            if s in stamp]) / 1e3
+        row["one_way_us"] = [float(np.median(one_way)), float(np.percentile(one_way, 99))]
+        meta = rec.metadata().get("hil.recorder", {})
+        row["recorder"] = {"lost": int(meta.get("lost_messages", -1)), "lag_p50_ms": float(meta.get("lag_p50_ns", 0)) / 1e6,
+                           "lag_p99_ms": float(meta.get("lag_p99_ns", 0)) / 1e6}
+    tr = traffic(out)
+    control = other = 0
+    for t in tr.values():
+        for key, n in t["delivered"].items():
+            if key.startswith("link/"):
+                control += n
+            else:
+                other += n
+    ticks = ticks or int(rate * duration)
+    row["deliveries_per_tick"] = {"control": control / ticks, "other": other / ticks}
+    row["puts_per_tick"] = sum(sum(t["put"].values()) for t in tr.values()) / ticks
+    row["traffic"] = tr
+    row["cpu"] = res.get("cpu_percent", {})
+    row["cpu_total"] = res.get("cpu_total_percent")
+    row.update({k: extra[k] for k in ("raw_zenoh_us", "raw_cpu_us_per_ping") if k in extra})
+    if "raw_cpu_us_per_ping" in extra and row["cpu_total"]:
+        stack_us_per_tick = row["cpu_total"] / 100 * 1e6 / rate
+        row["cpu_per_tick_in_raw_pings"] = stack_us_per_tick / extra["raw_cpu_us_per_ping"]
+    return row
+
+
+def show(rows: list[dict]) -> None:
+    def line(label, f):
+        print(f"  {label:44s}" + "".join(f"{f(r):>22s}" for r in rows))
+
+    print("\n" + " " * 46 + "".join(f"{r['rate']:>19g} Hz" for r in rows))
+    line("verdict / rig", lambda r: f"{r['verdict']} / {r['rig']}")
+    line("Zenoh deliveries per tick: control path", lambda r: f"{r['deliveries_per_tick']['control']:.2f}")
+    line("Zenoh deliveries per tick: everything else", lambda r: f"{r['deliveries_per_tick']['other']:.3f}")
+    line("Zenoh puts per tick (all processes)", lambda r: f"{r['puts_per_tick']:.2f}")
+    line("CPU total, % of one core (of 200)", lambda r: f"{r['cpu_total']}")
+    for name in PROCESSES:
+        line(f"  CPU {name}", lambda r, n=name: f"{r['cpu'].get(n, float('nan')):.0f}")
+    line("raw Zenoh ping CPU, us per put+delivery", lambda r: f"{r.get('raw_cpu_us_per_ping', float('nan')):.0f}")
+    line("stack CPU per tick / raw ping CPU", lambda r: f"{r.get('cpu_per_tick_in_raw_pings', float('nan')):.1f}")
+    for name in ("master", "slave", "device-master", "device-slave"):
+        line(f"{name} overruns (% of ticks)", lambda r, n=name: f"{r[n]['overruns']} ({r[n]['overrun_pct']:.2f} %)")
+        line(f"{name} period p50 / p99 us", lambda r, n=name: f"{r[n]['p50_us']:.0f} / {r[n]['p99_us']:.0f}")
+    line("relay applied-delay error p50 / p99 us", lambda r: "{:.0f} / {:.0f}".format(*r["relay_error_us"]))
+    line("one-way master->relay->slave p50/p99 us", lambda r: "{:.0f} / {:.0f}".format(*r["one_way_us"]))
+    line("raw Zenoh through the router p50/p99 us", lambda r: "{:.0f} / {:.0f}".format(*r.get("raw_zenoh_us", [0, 0])))
+    line("recorder lag p50 / p99 ms", lambda r: f"{r['recorder']['lag_p50_ms']:.1f} / {r['recorder']['lag_p99_ms']:.1f}")
+    line("recorder lost messages", lambda r: f"{r['recorder']['lost']}")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="scenarios/paper_case2.yaml")
     p.add_argument("--duration", type=float, default=30.0)
-    p.add_argument("--rate", type=float, default=1000.0)
+    p.add_argument("--rates", default="1000,500", help="comma-separated loop rates (Hz), run one after the other")
     p.add_argument("--profile", default="zero")
+    p.add_argument("--json", type=Path, help="also write the rows as JSON to this file")
     p.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.inside:
         result: dict = {}
-        t = threading.Thread(target=ping_and_sample, args=(args.duration, result))
+        t = threading.Thread(target=ping, args=(args.duration, result))
         t.start()
         t.join()
         print(json.dumps(result))
         return
-    out = run_stack(args)
-    report(out, args.rate)
+    rows = []
+    for rate in (float(r) for r in args.rates.split(",")):
+        out = run_stack(rate, args)
+        rows.append(report(out, rate, args.duration))
+        print(f"{rate:g} Hz: {out}", flush=True)
+    show(rows)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1) + "\n")
 
 
 if __name__ == "__main__":

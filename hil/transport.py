@@ -118,6 +118,22 @@ def build_config(opts: ZenohOptions) -> Any:
     return cfg
 
 
+class CountedPublisher:
+    """A publisher that counts its puts (the stack's Zenoh traffic is logged at close)."""
+
+    __slots__ = ("_pub", "count", "suffix")
+
+    def __init__(self, pub: Any, suffix: str):
+        self._pub, self.suffix, self.count = pub, suffix, 0
+
+    def put(self, data: bytes) -> None:
+        self.count += 1
+        self._pub.put(data)
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
 class ZenohNode:
     """A node's Zenoh session: keys under the rig prefix, publishers, subscribers, liveliness.
 
@@ -139,6 +155,8 @@ class ZenohNode:
         self._declared: list[Any] = []
         self._closed = False
         self._lock = threading.Lock()
+        self._publishers: list[CountedPublisher] = []
+        self.delivered: dict[str, int] = {}  # subscription -> samples delivered to this process
 
     def key(self, suffix: str) -> str:
         return f"{self.prefix}/{suffix}"
@@ -157,7 +175,9 @@ class ZenohNode:
             express=False,
         )
         self._declared.append(pub)
-        return pub
+        counted = CountedPublisher(pub, suffix)
+        self._publishers.append(counted)
+        return counted
 
     def batch_publisher(self, suffix: str, *, cache_samples: int) -> Any:
         """An observer-batch publisher on ``<rig>/<suffix>`` that can never delay a control sample.
@@ -183,7 +203,9 @@ class ZenohNode:
             publisher_detection=True,  # a subscriber that comes late fetches the cache (history)
         )
         self._declared.append(pub)
-        return pub
+        counted = CountedPublisher(pub, suffix)
+        self._publishers.append(counted)
+        return counted
 
     def batch_subscriber(self, suffix: str, callback: Callable[[str, bytes, int], None],
                          on_miss: Callable[[str, int], None] | None = None) -> Any:
@@ -196,9 +218,12 @@ class ZenohNode:
 
         prefix_len = len(self.prefix) + 1
         now = time.time_ns
+        delivered = self.delivered
+        delivered.setdefault(suffix, 0)
 
         def on_sample(sample: Any) -> None:
             recv = now()
+            delivered[suffix] += 1
             try:
                 callback(str(sample.key_expr)[prefix_len:], sample.payload.to_bytes(), recv)
             except Exception:
@@ -248,9 +273,12 @@ class ZenohNode:
         """
         prefix_len = len(self.prefix) + 1
         now = time.time_ns
+        delivered = self.delivered
+        delivered.setdefault(suffix, 0)
 
         def on_sample(sample: Any) -> None:
             recv = now()
+            delivered[suffix] += 1
             try:
                 callback(str(sample.key_expr)[prefix_len:], sample.payload.to_bytes(), recv)
             except Exception:  # a bad callback must not kill Zenoh's thread
@@ -290,11 +318,23 @@ class ZenohNode:
                 names.add(str(reply.ok.key_expr)[base:])
         return names
 
+    def traffic(self) -> dict[str, dict[str, int]]:
+        """Zenoh messages this process put (per publisher) and was delivered (per subscription)."""
+        put: dict[str, int] = {}
+        for p in self._publishers:
+            put[p.suffix] = put.get(p.suffix, 0) + p.count
+        return {"put": put, "delivered": dict(self.delivered)}
+
+    def log_traffic(self) -> None:
+        """Log :meth:`traffic` as one line (``benchmarks/bench_run.py`` reads it from the logs)."""
+        log.info("zenoh traffic of %s: %s", self.name, json.dumps(self.traffic(), separators=(",", ":")))
+
     def close(self) -> None:
         with self._lock:
             if self._closed:
                 return
             self._closed = True
+        self.log_traffic()
         for item in reversed(self._declared):
             try:
                 item.undeclare()

@@ -1,4 +1,4 @@
-"""The loop rate ``hil run`` chooses for a host, and what it hands the devices."""
+"""The loop rate ``hil run`` chooses, and what it hands the recorder, the relay and the devices."""
 
 from __future__ import annotations
 
@@ -13,26 +13,6 @@ from hil.scenario import load_scenario
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize(
-    ("cpus", "speed_ns", "limit"),
-    [
-        (1, 100.0, 250.0),
-        (2, 140.0, 500.0),
-        (3, 199.0, 500.0),
-        (2, 270.0, 250.0),  # the slow day of BENCHMARKS.md
-        (3, 201.0, 250.0),
-        (1, 400.0, 250.0),  # never below 250 Hz
-        (4, 400.0, None),
-        (8, 100.0, None),
-    ],
-)
-def test_rate_limit_by_cpus_and_interpreter_speed(cpus, speed_ns, limit):
-    got, why = launcher.host_rate_limit(cpus, speed_ns)
-    assert got == limit
-    assert f"{cpus} CPU" in why
-    assert ("slow interpreter" in why) == (limit is not None and speed_ns > 200.0 and cpus in (2, 3))
-
-
 def test_requested_rate_wins_and_is_checked():
     assert launcher.host_rate(1000.0, 1000.0) == 1000.0
     from hil.errors import ConfigError
@@ -41,10 +21,22 @@ def test_requested_rate_wins_and_is_checked():
         launcher.host_rate(1000.0, 5.0)
 
 
-def test_cap_never_raises_the_scenario_rate(monkeypatch):
-    monkeypatch.setattr(launcher, "host_rate_limit", lambda: (250.0, "2 CPU(s)"))
-    assert launcher.host_rate(100.0, None) == 100.0
-    assert launcher.host_rate(1000.0, None, quiet=True) == 250.0
+def test_the_scenario_rate_runs_on_any_host():
+    # no cap by CPU count or interpreter speed any more: the rig check says when a host cannot keep up
+    assert launcher.host_rate(1000.0, None) == 1000.0
+    assert launcher.host_rate(100.0, None, quiet=True) == 100.0
+
+
+def test_the_plan_records_no_bus_and_the_oracle_gets_live_events(tmp_path):
+    for estimator, live in (("echo", False), ("oracle", True)):
+        overrides = [f"master.estimator.use={estimator}"]
+        scen = load_scenario(ROOT / "scenarios" / "paper_case2.yaml", overrides)
+        plan = launcher.plan(scen, scenario_arg="scenarios/paper_case2.yaml", overrides=overrides, out_dir=tmp_path,
+                             can={"master": "virtual:m", "slave": "virtual:s"}, port=7447, t0_ns=1, duration=1.0,
+                             rig="hil/default", verbose=False)
+        procs = {p.name: p.argv for p in plan.processes}
+        assert not {"--can-master", "--can-slave"} & set(procs["recorder"])
+        assert ("--live-events" in procs["relay"]) is live
 
 
 def test_probe_reads_a_plausible_time_per_step():

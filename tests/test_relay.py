@@ -26,7 +26,6 @@ import numpy as np
 import pytest
 
 from hil.errors import ConfigError
-from hil.launcher import SLOW_PYTHON_NS
 from hil.observe import subscribe_observed
 from hil.messages import LoopTiming, MasterSample, RelayEvent, SlaveSample, decode, encode
 from hil.netem import NetemSampler, profile_from_mapping
@@ -44,6 +43,7 @@ from tests.test_router import ROOT, hil_process, run_hil, running_router
 TYPES = {"m2s": MasterSample, "s2m": SlaveSample}
 # a sanity bound (the 200 us target is shown by benchmarks/bench_relay.py): on a host about half as
 # fast as usual (BENCHMARKS.md, 2026-12-17) the relay's wake-ups slip by up to 10 ms at p99
+SLOW_PYTHON_NS = 200.0  # hil.rt.python_speed_ns of a host about half as fast as the build machine's usual
 APPLIED_P99_NS = 10_000_000 if python_speed_ns() > SLOW_PYTHON_NS else 2_000_000
 E2E_P50_NS = 10_000_000
 E2E_P95_NS = 30_000_000

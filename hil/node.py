@@ -110,9 +110,9 @@ class Node:
         self.malformed_log = RateLimitedLog(log)
         self.arm = scen.master_arm if self.role == "master" else scen.slave_arm
         self.site = self.build_site()
-        from hil.observe import ObserverStream
+        from hil.observe import NullObserver
 
-        self.observer = ObserverStream(self.role, None)  # run() replaces it with a publishing one
+        self.observer: Any = NullObserver()  # run() replaces it with a publishing stream
 
     def build_site(self) -> Any:  # pragma: no cover - overridden
         raise NotImplementedError

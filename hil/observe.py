@@ -256,3 +256,16 @@ def subscribe_observed(zn: Any, callbacks: dict[str, Callable[[str, bytes, int],
                 cb(topic, data, log_ns)
 
     return zn.subscribe(f"{OBSERVE_PREFIX}/{producer}", on_batch)
+
+
+class NullObserver:
+    """An observer stream that keeps nothing (a node before :meth:`hil.node.Node.run` opens its own)."""
+
+    def message(self, topic: str, log_ns: int, payload: bytes) -> None:
+        pass
+
+    def frame(self, site: str, log_ns: int, msg: Any) -> None:
+        pass
+
+    def flush(self, now_ns: int | None = None, *, force: bool = False) -> bool:
+        return False

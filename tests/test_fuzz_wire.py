@@ -521,7 +521,10 @@ def test_recorder_every_key(tmp_path, items):
     expect_bad: dict[str, list[bytes]] = {}
     expect_good: dict[str, list[bytes]] = {}
     now = 1_700_000_000_000_000_000
+    keys = {s for s, _ in items}
     for suffix, data in items:
+        if suffix.startswith("_malformed/") and suffix.removeprefix("_malformed/") in keys:
+            continue  # the recorder's own channel for that key's malformed payloads: counted there
         type_ = CHANNELS.get(suffix)
         payload = data.draw(payloads(type_, SEQS) if type_ in SCHEMAS else payloads(MasterSample, SEQS))
         if _recorder_bug(suffix, payload):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shlex
 
 import pytest
 
@@ -68,6 +69,36 @@ def test_no_seed_prints_a_line_older_iproute2_accepts(capsys):
     rc, with_seed, _ = run(capsys, "show", "lan", "--dev", "lo")
     rc, without, _ = run(capsys, "show", "lan", "--dev", "lo", "--no-seed")
     assert with_seed.replace(" seed 3\n", "\n", 1) == without
+
+
+@pytest.mark.parametrize("dev", ["a b", "eth0; rm -rf x", "$(id)", "eth0'", "", ".", "..", "sixteen_chars_ok"])
+def test_a_dev_the_tc_line_cannot_carry_is_bad_input(capsys, dev):
+    # the tc line is pasted into a shell: a device name with a blank, a quote or a `;` would run
+    # something else, one of 16 characters is not an interface name
+    for argv in (["show", "lan", "--dev", dev], ["show", "lan", "--dev", dev, "--json"]):
+        rc, out, err = run(capsys, *argv)
+        assert rc == 2 and out == ""
+        assert err.splitlines() == [f"error: --dev: expected an interface name of at most 15 letters, digits, "
+                                    f"'_', '-' or '.', found {dev!r}"]
+
+
+@pytest.mark.parametrize("dev", ["eth0", "enp0s31f6", "eth0.100", "br-1a2b3c4d5e6f", "wlan_0"])
+def test_the_tc_line_pastes_into_a_shell_as_it_is(capsys, dev):
+    rc, out, _ = run(capsys, "show", "paper_case2_forward", "--dev", dev, "--json")
+    assert rc == 0
+    tc = json.loads(out)["tc"]
+    assert shlex.split(tc) == tc.split() == ["tc", "qdisc", "add", "dev", dev, "root", "netem", "delay", "120ms",
+                                             "15ms", "distribution", "normal", "rate", "100mbit", "seed", "1201"]
+
+
+def test_vcan_setup_checks_its_names_with_the_same_rule(capsys):
+    assert hil_main(["vcan-setup", "--channels", "vcan0", "can 1"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "error: --channels: expected an interface name of at most 15 letters, digits, '_', '-' or '.', "
+        "found 'can 1'"]
+    assert hil_main(["vcan-setup", "--channels", "vcan7"]) == 0
+    out = capsys.readouterr().out
+    assert "ip link add dev vcan7 type vcan" in out and "vcan0" not in out
 
 
 def test_a_profile_without_seed_has_no_seed_anywhere(capsys, tmp_path):

@@ -6,6 +6,7 @@ import argparse
 import functools
 import logging
 import os
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -91,6 +92,37 @@ def output_path(path: str | os.PathLike[str], option: str, *, directory: bool = 
             raise ConfigError(f"cannot create the directory {target}: {exc.strerror or exc}",
                               field=where) from None
     return path
+
+
+#: A network interface name a printed command can carry unquoted: at most 15 characters (the
+#: kernel's IFNAMSIZ less the NUL) of letters, digits, ``_``, ``-`` and ``.``, not ``.`` or ``..``.
+_INTERFACE = re.compile(r"[A-Za-z0-9_.-]{1,15}")
+
+
+def interface_name(name: str, option: str) -> str:
+    """Check a network interface name given on the command line (``--dev``, ``--channels``).
+
+    Parameters
+    ----------
+    name
+        The name as typed.
+    option
+        The option that gave it, named in the error.
+
+    Returns
+    -------
+    str
+        ``name``, which pastes into a shell as it is (it needs no quoting).
+
+    Raises
+    ------
+    ConfigError
+        Naming the option, when ``name`` is not a name the kernel takes or needs quoting.
+    """
+    if not _INTERFACE.fullmatch(name) or name in (".", ".."):
+        raise ConfigError(f"expected an interface name of at most 15 letters, digits, '_', '-' or '.', "
+                          f"found {name!r}", field=option)
+    return name
 
 
 def setup_logging(verbose: int = 0, debug: bool = False) -> None:

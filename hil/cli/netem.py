@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hil.cli.common import cli_entry, parser
+from hil.cli.common import cli_entry, interface_name, parser
 from hil.errors import ConfigError
 from hil.netem import (
     PROFILE_DIR,
@@ -294,6 +294,8 @@ def _run(args: argparse.Namespace) -> int:
             for r in rows:
                 print(f"{r['name'].ljust(width)}  {r['description']}")
         return 0
+    if args.action == "show":  # the tc line pastes into a shell as it is
+        interface_name(args.dev, "--dev")
     path = resolve_profile_path(args.profile)
     profile = load_profile(path)
     if args.action == "show":

@@ -4,16 +4,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import shlex
 import shutil
 import subprocess
 from pathlib import Path
 
-from hil.cli.common import cli_entry, parser
-from hil.errors import ConfigError, HilError
-
-_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,15}$")
+from hil.cli.common import cli_entry, interface_name, parser
+from hil.errors import HilError
 
 
 class VcanSetupError(HilError):
@@ -71,12 +68,7 @@ def _exists(ch: str) -> bool:
 def run(args: argparse.Namespace) -> int:
     channels = list(dict.fromkeys(args.channels))
     for ch in channels:
-        if not _NAME.match(ch):
-            raise ConfigError(
-                f"expected an interface name of at most 15 letters, digits, '_', '-' or '.', "
-                f"found {ch!r}",
-                field="--channels",
-            )
+        interface_name(ch, "--channels")
     cmds = commands(channels)
     if not args.run:
         for c in cmds:

@@ -296,6 +296,42 @@ def test_dbc_generator_rejects_clashing_ids():
         mit.dbc_text([a, other])
 
 
+def test_the_dbc_clash_is_a_hil_config_error():
+    from hil.errors import ConfigError
+
+    a, b = paper_devices()
+    import msgspec
+
+    clash = msgspec.structs.replace(b, force_sensor=msgspec.structs.replace(b.force_sensor, can_id=a.motor.can_id))
+    with pytest.raises(ConfigError) as info:
+        mit.dbc_text([a, clash])
+    assert isinstance(info.value, mit.CanIdError) and isinstance(info.value, ValueError)
+    assert str(info.value) == f"CAN IDs used twice: [{a.motor.can_id}]"
+
+
+def test_the_dbc_command_writes_the_shipped_dbc_and_reports_bad_input_in_one_line(tmp_path, capsys):
+    devices = [str(ROOT / "devices" / "paper_master.yaml"), str(ROOT / "devices" / "paper_slave.yaml")]
+    out = tmp_path / "new" / "rig.dbc"
+    assert mit.main([*devices, "-o", str(out)]) == 0
+    assert out.read_text() == DBC_PATH.read_text()
+    assert mit.main(devices) == 0
+    assert capsys.readouterr().out == DBC_PATH.read_text()
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("x\n")
+    missing = tmp_path / "nowhere.yaml"
+    for argv, line in [
+        ([str(missing)], f"error: {missing}: file not found"),
+        ([*devices, "-o", f"{blocker}/rig.dbc"],
+         f"error: --output {blocker}/rig.dbc: expected {blocker} to be a directory (a parent of the output "
+         "file), found a file"),
+        ([*devices, "-o", str(tmp_path)], f"error: --output {tmp_path}: expected a file to write, found a directory"),
+    ]:
+        assert mit.main(argv) == 2
+        captured = capsys.readouterr()
+        assert captured.out == "" and captured.err.splitlines() == [line]
+    assert not (blocker.parent / "rig.dbc").exists()
+
+
 def test_pack_is_fast_enough_for_two_kilohertz():
     import time
 

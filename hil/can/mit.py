@@ -51,7 +51,7 @@ import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
-from hil.errors import DecodeError
+from hil.errors import ConfigError, DecodeError
 
 ENTER_MOTOR_MODE = bytes.fromhex("FFFFFFFFFFFFFFFC")
 EXIT_MOTOR_MODE = bytes.fromhex("FFFFFFFFFFFFFFFD")
@@ -96,6 +96,11 @@ _M12 = 0xFFF
 
 class FrameError(DecodeError, ValueError):
     """A CAN frame has the wrong length or fails its checksum."""
+
+
+class CanIdError(ConfigError, ValueError):
+    """Device files that cannot share a bus: an ID used twice with different scalings, or
+    replies sent to different IDs (:func:`dbc_text`)."""
 
 
 class MitRanges(NamedTuple):
@@ -437,8 +442,8 @@ def dbc_text(devices: Sequence[Any]) -> str:
     their byte 0 (the motor ID), each with its motor's scalings; each force sensor has its
     message. The special frames cannot get a layout of their own in a DBC (they use the command
     ID and differ only by their full 8-byte pattern); they are described in the command's
-    comment. Raises ``ValueError`` when two devices share a motor or sensor ID with different
-    scalings, or replies would go to different IDs.
+    comment. Raises :class:`CanIdError` (a ``ValueError``) when two devices share a motor or
+    sensor ID with different scalings, or replies would go to different IDs.
     """
     motors: dict[int, Any] = {}
     sensors: dict[int, Any] = {}
@@ -446,19 +451,19 @@ def dbc_text(devices: Sequence[Any]) -> str:
     for dev in devices:
         m, f = dev.motor, dev.force_sensor
         if m.can_id in motors and MitRanges.of(motors[m.can_id]) != MitRanges.of(m):
-            raise ValueError(f"motor ID {m.can_id} is used by two devices with different ranges")
+            raise CanIdError(f"motor ID {m.can_id} is used by two devices with different ranges")
         motors[m.can_id] = m
         names[m.can_id] = dev.name
         if f.can_id in sensors and sensors[f.can_id].range != f.range:
-            raise ValueError(f"force sensor ID {f.can_id:#x} is used twice with different ranges")
+            raise CanIdError(f"force sensor ID {f.can_id:#x} is used twice with different ranges")
         sensors[f.can_id] = f
     reply_ids = {getattr(m, "reply_id", 0) for m in motors.values()}
     if len(reply_ids) != 1:
-        raise ValueError(f"expected one reply ID for all motors, found {sorted(reply_ids)}")
+        raise CanIdError(f"expected one reply ID for all motors, found {sorted(reply_ids)}")
     reply_id = reply_ids.pop()
     clash = (set(motors) | {reply_id}) & set(sensors) | ({reply_id} & set(motors))
     if clash:
-        raise ValueError(f"CAN IDs used twice: {sorted(clash)}")
+        raise CanIdError(f"CAN IDs used twice: {sorted(clash)}")
 
     nodes = [f"Motor{i}" for i in sorted(motors)] + [f"ForceSensor{i:X}" for i in sorted(sensors)]
     out = [
@@ -531,24 +536,41 @@ def dbc_text(devices: Sequence[Any]) -> str:
     return "".join(out)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m hil.can.mit DEVICE.yaml... [-o OUT.dbc]``: regenerate a rig DBC."""
+def _build():
     import argparse
-    import sys
 
-    from hil.models.devices import load_device
-
-    p = argparse.ArgumentParser(prog="python -m hil.can.mit", description=main.__doc__)
+    p = argparse.ArgumentParser(prog="python -m hil.can.mit", description="Regenerate a rig DBC from device files.")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.add_argument("devices", nargs="+", help="device files (devices/*.yaml)")
     p.add_argument("-o", "--output", help="write here instead of standard output")
-    args = p.parse_args(argv)
+    return p
+
+
+def _write_dbc(args: Any) -> int:
+    import sys
+
+    from hil.cli.common import output_path
+    from hil.models.devices import load_device
+
+    out = output_path(args.output, "--output", create=False) if args.output else None
     text = dbc_text([load_device(d) for d in args.devices])
-    if args.output:
-        with open(args.output, "w", encoding="utf-8") as fh:
-            fh.write(text)
-    else:
+    if out is None:
         sys.stdout.write(text)
+        return 0
+    output_path(out, "--output")
+    out.write_text(text, encoding="utf-8")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hil.can.mit DEVICE.yaml... [-o OUT.dbc]``: regenerate a rig DBC.
+
+    Bad input (a missing or invalid device file, clashing IDs, an output path that cannot be
+    written) is one ``error:`` line and status 2, as for every ``hil`` command.
+    """
+    from hil.cli.common import cli_entry
+
+    return cli_entry(_write_dbc, _build)(argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -374,10 +374,13 @@ def node_main(role: str, argv: list[str] | None) -> int:
     from hil.transport import zenoh_options
 
     def body(args) -> int:
+        from hil.can.bus import parse_can_spec
+
         if args.rate is not None and not (10 <= args.rate <= 20000):
             raise ConfigError(f"expected a rate between 10 and 20000 Hz, found {args.rate:g}", field="--rate")
+        can = str(parse_can_spec(args.can))  # before any session, bus or real-time setting
         scen = load_scenario(args.scenario, args.overrides)
-        opts = NodeOptions(can=args.can, zenoh=zenoh_options(args), params=args.params, rate=args.rate,
+        opts = NodeOptions(can=can, zenoh=zenoh_options(args), params=args.params, rate=args.rate,
                            duration=args.duration, realtime=args.realtime, cpu=args.cpu,
                            oracle=getattr(args, "oracle", False))
         node = MasterNode(scen, opts) if role == "master" else SlaveNode(scen, opts)

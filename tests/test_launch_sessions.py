@@ -90,3 +90,18 @@ def test_can_options_are_checked_where_they_are_parsed(command, option):
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.startswith(f"error: {option}: expected a CAN bus such as"), proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("role", ["master", "slave"])
+def test_a_node_checks_its_can_option_before_it_starts_anything(role, monkeypatch, capsys):
+    import hil.node
+
+    def must_not_start(*args, **kwargs):
+        raise AssertionError("the node went on to start with a bad --can")
+
+    monkeypatch.setattr(hil.node, "ZenohNode", must_not_start)
+    monkeypatch.setattr(hil.node, "tune_process", must_not_start)
+    assert hil.node.node_main(role, ["--scenario", "scenarios/paper_case2.yaml", "--can", "vcan0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --can: expected a CAN bus such as"), err
+    assert "Traceback" not in err

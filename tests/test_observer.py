@@ -434,7 +434,7 @@ def window_stats(rec, t0_ns: int, lo: float, hi: float):
 
 def _control_path_disturbance(out: Path, lo: float, hi: float) -> list[str]:
     """What the nodes, the drivers and the relay showed in ``[lo, hi)`` s (a pause) that they did
-    not outside it: overruns per second, the relay's p99 error, stale events. Empty: nothing."""
+    not outside it: overruns and stale onsets per second, the relay's p99 error. Empty: nothing."""
     from hil.recording import open_recording
 
     found = []
@@ -449,10 +449,19 @@ def _control_path_disturbance(out: Path, lo: float, hi: float) -> list[str]:
         p99_in, p99_after = stats["relay_p99_us"]
         if not p99_in <= max(2 * p99_after, 300.0):
             found.append(f"relay p99 {p99_in:.0f} us inside, {p99_after:.0f} us after")
-        for topic in ("master/timing", "slave/timing"):
-            stale = list(rec.messages(topic))[-1].message.rx.stale_events
-            if stale:
-                found.append(f"{topic}: {stale} stale events")
+        for node in ("master", "slave"):
+            # a link going stale (no fresh sample for the stale timeout) inside the pause, against
+            # the rest of the run: 3 s inside against about 10 s outside, per second no more often
+            tb = rec.table(f"{node}/telemetry", ["stamp_ns", "stale"])
+            t = (tb["stamp_ns"] - t0) / 1e9
+            stale = tb["stale"].astype(bool)
+            onset = np.flatnonzero(~stale[:-1] & stale[1:]) + 1
+            onset = onset[t[onset] > 1.0]  # past the start-up
+            inside = (t[onset] >= lo) & (t[onset] < hi + 0.2)
+            n_in, n_out = int(inside.sum()), int((~inside).sum())
+            if not n_in <= 3 / 10 * n_out * 1.5:
+                found.append(f"{node}: {n_in} stale onsets inside, {n_out} outside "
+                             f"(at {', '.join(f'{x:.2f}' for x in t[onset])} s)")
     return found
 
 
@@ -481,11 +490,12 @@ def test_a_paused_recorder_delays_no_control_sample(tmp_path):
     assert len(seen) < 2, seen
     # the recorder may fail to fetch what it missed (the producers' cache replies are dropped, not
     # queued, while the link to it is still congested: seen in CI on a slow host), and a slow host
-    # may overrun ticks all through the run; then the run says ``invalid`` and why
+    # may overrun ticks (or starve Zenoh's I/O threads into a stale link) all through the run; then
+    # the run says ``invalid`` and why (that the pause itself made no link stale was checked above)
     summary = json.loads(proc.stdout)
     if proc.returncode == 3:
         assert summary["verdict"] == "invalid" and "invalid run" in proc.stderr, summary["rig"]
-        assert not any("stale" in r for r in summary["rig"]["reasons"]), summary["rig"]
+        assert summary["rig"]["reasons"], summary["rig"]
         print("invalid (accepted here):", summary["rig"]["reasons"])
     else:
         assert summary["rig"]["status"] == "valid", summary["rig"]

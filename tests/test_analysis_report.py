@@ -160,15 +160,26 @@ def test_a_numerical_residue_is_within_the_passivity_tolerance():
     assert d["abs_power_in_integral_j"] == pytest.approx(flowed, rel=1e-6)
     assert d["generated_fraction"] == pytest.approx(0.001, rel=1e-6)
     assert d["passive"] and d["tolerance_fraction"] == REL_TOL == 0.01
-    assert headline(d) == (f"generated {generated:.3g} J, 0.1 % of the {flowed:.3g} J that flowed in "
-                           "(tolerance 1 %): passive (within the tolerance)")
+    assert headline(d) == (f"generated {generated:.3g} J, 0.1 % of the {flowed:.3g} J that passed the master "
+                           "port (tolerance 1 %): passive (within the tolerance)")
 
 
 def test_energy_beyond_the_tolerance_is_not_passive():
     p, generated, flowed = _constant_flow_channel(0.05)
     d = {"available": True, **p.to_dict()}
     assert not d["passive"]
-    assert headline(d).endswith("5 % of the " + f"{flowed:.3g} J that flowed in (tolerance 1 %): not passive")
+    assert headline(d).endswith(f"5 % of the {flowed:.3g} J that passed the master port (tolerance 1 %): not passive")
+
+
+def test_the_headline_scale_is_the_energy_through_the_master_port_either_way():
+    """The master port gives out 0.5 W for 10 s (F_r v_m < 0, as in an unstable run) and the slave
+    port nothing: the net "in" is -5 J, the channel generated 5 J, all of the 5 J that passed."""
+    t = np.arange(0.0, 10.0, 1e-3)
+    ones = np.ones_like(t)
+    p = passivity_observer(t, -1.0 * ones, 0.5 * ones, 0.0 * ones, 0.1 * ones, k_p=0.2, k_f=4.0)
+    d = {"available": True, **p.to_dict()}
+    assert d["energy_in_j"] == pytest.approx(-5.0, rel=1e-9) and d["abs_power_in_integral_j"] == pytest.approx(5.0)
+    assert headline(d) == "generated 5 J, 100 % of the 5 J that passed the master port (tolerance 1 %): not passive"
 
 
 def test_case2_headline_states_the_generated_energy(report):
@@ -215,6 +226,16 @@ def test_condition_plot_shows_the_band_that_matters_up_to_nyquist(report):
     marker = [ln for ln in ax.lines if ln.get_marker() == "o"]
     assert len(marker) == 1 and marker[0].get_ydata()[0] == pytest.approx(peak)
     assert f"peak {peak:.2f} dB" in marker[0].get_label()
+    assert not marker[0].get_clip_on()  # a DC peak on the frame's edge stays whole
+    # the gap to the nearest threshold ((28), -6.02 dB) as one segment at the peak, no arrowheads
+    # (on a 1-2 dB gap they overlapped into a blot)
+    nearest = min(c.threshold_db for c in conds if abs(c.threshold_db - peak) < 3)
+    gaps = [ln for ln in ax.lines if len(ln.get_xdata()) == 2 and ln.get_xdata()[0] == ln.get_xdata()[1]]
+    assert len(gaps) == 1
+    assert list(gaps[0].get_xdata()) == [conds[0].peak_w] * 2
+    assert list(gaps[0].get_ydata()) == pytest.approx([peak, nearest], abs=1e-12)
+    assert nearest == pytest.approx(-6.02, abs=0.01)
+    assert not [t for t in ax.texts if getattr(t, "arrow_patch", None) is not None]
     plt.close(fig)
 
 
@@ -256,3 +277,103 @@ def test_figures_not_placed_beside_a_table_come_last_under_their_heading(tmp_pat
     assert "Other figures" not in to_html(blocks, [a], title="t")
     md = to_markdown(blocks, [a])
     assert "| h\\|1 |" in md and "Other figures" not in md and md.index("| h\\|1 |") < md.index("](a.png)")
+
+
+# --- what a reader stumbled on ------------------------------------------------------------------
+
+
+def _drawn(monkeypatch, draw, an, tmp_path):
+    """The figure ``draw`` makes, kept open instead of saved."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hil.analysis import figures
+
+    kept = []
+    monkeypatch.setattr(figures, "_save", lambda fig, plt_, path: kept.append(fig) or path)
+    draw(an, tmp_path, plt)
+    assert len(kept) == 1
+    return kept[0]
+
+
+def test_the_estimate_in_use_is_drawn_on_top(report, monkeypatch, tmp_path):
+    """Case II in the simulator: the oracle equals the truth; drawn after the echo estimate the
+    controller uses, it hid it. The one in use is on top in both panels, and says so."""
+    from hil.analysis.figures import estimators_figure
+
+    an, _ = report
+    fig = _drawn(monkeypatch, estimators_figure, an, tmp_path)
+    for ax in fig.axes:
+        lines = {ln.get_label(): ln for ln in ax.lines}
+        assert {"echo (used)", "oracle"} <= set(lines) and "echo" not in lines
+        top = lines.pop("echo (used)").get_zorder()
+        assert all(top > ln.get_zorder() for ln in lines.values())
+
+
+def test_the_envelope_legend_names_the_test_that_decided(report, monkeypatch, tmp_path):
+    """A chatter or a limit cycle is unstable at a growth rate near 0: the legend says which test
+    decided, as the verdict box does."""
+    from hil.analysis.figures import envelope_figure
+
+    an, _ = report
+    fig = _drawn(monkeypatch, envelope_figure, an, tmp_path)
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert [s.test for s in an.verdict.signals] == ["settled", "settled"]
+    assert len(labels) == 2 and all(lb.endswith("(STABLE: settled)") for lb in labels), labels
+
+
+def test_the_estimator_table_has_one_row_per_estimator_with_values():
+    from hil.analysis.network import estimator_rows
+
+    def e(bias, count=100):
+        return {"count": count, "coverage": count / 100, "bias_s": bias, "rms_s": 0.002, "p99_abs_s": 0.005,
+                "max_abs_s": 0.01}
+
+    nan = float("nan")
+    est = {"used": "echo", "estimators": {"used": e(0.001), "echo": e(0.001), "fir": e(0.014),
+                                          "oracle": {**e(nan, 0), "coverage": 0.0}}}
+    assert [r[0] for r in estimator_rows(est)] == ["echo (used)", "fir"]  # no copy, no empty oracle (HIL)
+    assert estimator_rows(est)[0][1:] == ["1 ms", "2 ms", "5 ms", "10 ms", "1"]
+    est["estimators"]["used"] = e(0.003)  # the controller used something else: both shown
+    assert [r[0] for r in estimator_rows(est)] == ["used", "echo (used)", "fir"]
+
+
+def test_step_rows_print_a_residue_as_0_and_an_unsettled_ratio_as_such(report):
+    from hil.analysis.formatting import num, percent
+    from hil.analysis.transparency import ratio_text, step_text
+
+    assert (percent(2.74e-07), percent(226.04), percent(0.05), percent(None)) == ("0 %", "226 %", "0.05 %", "n/a")
+    an, files = report
+    pos = an.metrics["transparency"]["position"]
+    assert 0 < pos["overshoot_pct"] < 0.01  # still creeping to its final value: a residue
+    assert step_text(pos).endswith(" / 0 %") and ratio_text(pos) == num(pos["steady_state_ratio"])  # settled
+    html = files.html.read_text()
+    assert "e-07 %" not in html and "e-06 %" not in html
+    # an oscillating run (the limit cycle of a direct controller) has no steady state to take a ratio of
+    swinging = {"steady_state_ratio": 0.8007, "steps": [{"settling_time_s": None}]}
+    assert ratio_text(swinging) == "0.8007 (not settled)"
+    assert ratio_text({**swinging, "steps": [{"settling_time_s": float("nan")}]}) == "0.8007 (not settled)"
+
+
+def test_the_condition_table_states_levels_as_the_plot_does(report):
+    _, files = report
+    md = files.markdown.read_text()
+    rows = [line for line in md.splitlines() if line.startswith("| (35) |") or line.startswith("| (28) |")]
+    assert len(rows) == 4
+    assert all("| -6.02 dB |" in r for r in rows if r.startswith("| (28)")), rows
+    assert all("| 0.00 dB |" in r for r in rows if r.startswith("| (35)")), rows
+
+
+def test_a_hil_run_names_the_command_it_recorded_as_the_recorder_s():
+    from hil.analysis.origin import report_blocks
+
+    def label(source, command):
+        rows = report_blocks({"provenance": {"source": source, "command": command}})[1][2]
+        return next(r[0] for r in rows if r[0].startswith("command"))
+
+    rec = "/x/.venv/bin/hil record -o runs/a/run.mcap --scenario s.yaml --set rate=500"
+    assert label("hil run", rec).startswith("command (the recorder's, started by hil run")
+    assert label("hil record", rec) == "command"  # a recorder started by hand: the user's command
+    assert label("sim", ".venv/bin/hil sim s.yaml -o r.mcap") == "command"

@@ -350,13 +350,17 @@ def estimators_figure(an: Any, directory: Path, plt: Any) -> Path | None:
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     # the truth wide and light underneath: an estimate equal to it (oracle, a good echo) stays visible
     a1.plot(*decimate(sig.t, an.truth * 1e3), color="0.7", lw=3.0, label="truth (relay)", zorder=1)
+    used = (an.metrics.get("delay_estimation") or {}).get("used")
     for i, name in enumerate(("echo", "fir", "fixed", "oracle")):
         est = sig.master.get(f"delay_{name}")
         if est is None or not np.isfinite(est).any():
             continue
-        a1.plot(*decimate(sig.t, est * 1e3), lw=0.7, color=f"C{i}", label=name, zorder=2 + i)
-        a2.plot(*decimate(sig.t, (est - an.truth) * 1e3), lw=0.7, color=f"C{i}", label=name)
-    used = (an.metrics.get("delay_estimation") or {}).get("used")
+        # the estimate the controller uses on top: the simulator's oracle, drawn after it,
+        # would hide it under a copy of the truth
+        z = 10 if name == used else 2 + i
+        label = f"{name} (used)" if name == used else name
+        a1.plot(*decimate(sig.t, est * 1e3), lw=0.7, color=f"C{i}", label=label, zorder=z)
+        a2.plot(*decimate(sig.t, (est - an.truth) * 1e3), lw=0.7, color=f"C{i}", label=label, zorder=z)
     a1.set_title(f"{_title(an)}: delay estimators (the controller uses {used})")
     a1.set_ylabel("round trip (ms)")
     a2.set_ylabel("estimate - truth (ms)")
@@ -392,7 +396,9 @@ def envelope_figure(an: Any, directory: Path, plt: Any) -> Path | None:
             "o-",
             ms=3,
             lw=0.8,
-            label=f"{s.name}: growth {s.growth_rate:.3g} +- {fit_half_width(s):.2g} 1/s ({s.verdict.upper()})",
+            # with the test that decided: a chatter or a limit cycle is unstable at a growth of ~0
+            label=f"{s.name}: growth {s.growth_rate:.3g} +- {fit_half_width(s):.2g} 1/s ({s.verdict.upper()}"
+                  + (f": {s.test.replace('_', ' ')})" if s.test else ")"),
         )
         if s.fit is not None and s.fit.windows >= 2:  # the fitted line over the fitted windows
             c = centres[-s.fit.windows:]

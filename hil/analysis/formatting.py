@@ -58,3 +58,25 @@ def ms(x: Any) -> str:
         For example ``ms(0.15)`` is ``'150 ms'``; ``None`` or NaN is ``'n/a'``.
     """
     return num(x, 4, 1e3, "ms")
+
+
+def percent(x: Any, resolution: float = 0.01) -> str:
+    """A percentage with 3 significant digits, ``0 %`` below ``resolution`` (in %).
+
+    Parameters
+    ----------
+    x : float or None
+        The value in %.
+    resolution : float
+        Smaller magnitudes are a numerical residue, not a value a reader should weigh (a step
+        response's overshoot of ``2.7e-07 %`` while it still creeps to its final value).
+
+    Returns
+    -------
+    str
+        For example ``percent(226.04)`` is ``'226 %'``, ``percent(2.7e-07)`` is ``'0 %'``;
+        ``None`` or NaN is ``'n/a'``.
+    """
+    if x is not None and not isinstance(x, str) and math.isfinite(float(x)) and abs(float(x)) < resolution:
+        return "0 %"
+    return num(x, 3, unit="%")

@@ -395,17 +395,30 @@ def report_blocks(m: dict[str, Any]) -> list[tuple]:
     )
     est = m.get("delay_estimation") or {}
     if est.get("available"):
-        rows = [
-            [
-                name + (" (used)" if name == est.get("used") else ""),
-                ms(e["bias_s"]),
-                ms(e["rms_s"]),
-                ms(e["p99_abs_s"]),
-                ms(e["max_abs_s"]),
-                num(e["coverage"], 3),
-            ]
-            for name, e in est["estimators"].items()
-        ]
-        table = ("table", ["estimator", "bias", "RMS", "p99 |error|", "max |error|", "coverage"], rows)
+        table = ("table", ["estimator", "bias", "RMS", "p99 |error|", "max |error|", "coverage"],
+                 estimator_rows(est))
         out.append(("figure", "estimators.png", [table]))
     return out
+
+
+_ERRORS = ("bias_s", "rms_s", "p99_abs_s", "max_abs_s", "coverage")
+
+
+def estimator_rows(est: dict[str, Any]) -> list[list[str]]:
+    """The estimator table's rows: one per estimator with values, the one in use marked.
+
+    The ``used`` entry (the delay the controller used) gets no row of its own when it is the
+    named estimator's to the last digit, and an estimator the recording has no value of (the
+    simulator's oracle in a HIL run) none at all; the metrics keep both.
+    """
+    named = est["estimators"]
+    used = est.get("used")
+    rows = []
+    for name, e in named.items():
+        if e.get("count", 1) == 0:  # no value: its errors are all NaN
+            continue
+        if name == "used" and used in named and all(e.get(k) == named[used].get(k) for k in _ERRORS):
+            continue
+        rows.append([name + (" (used)" if name == used else ""), ms(e["bias_s"]), ms(e["rms_s"]),
+                     ms(e["p99_abs_s"]), ms(e["max_abs_s"]), num(e["coverage"], 3)])
+    return rows

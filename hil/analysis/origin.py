@@ -102,6 +102,15 @@ def _text(x: Any) -> str:
     return "not recorded" if x is None else x if isinstance(x, str) else num(x)
 
 
+def _command_label(p: dict[str, Any]) -> str:
+    """``command``, or what the command is when it is not the one a user typed: in a ``hil run``
+    recording it is the recorder's (``hil record ...``), one of the processes the run started."""
+    cmd = p.get("command") or ""
+    if p.get("source") == "hil run" and " record " in f" {cmd} ":
+        return "command (the recorder's, started by hil run; all: the run's commands.sh)"
+    return "command"
+
+
 def report_blocks(m: dict[str, Any]) -> list[tuple]:
     """The report's provenance block: what produced the recording and this report."""
     p = m.get("provenance")
@@ -117,7 +126,7 @@ def report_blocks(m: dict[str, Any]) -> list[tuple]:
         ["seeds", f"scenario {_text(seeds.get('scenario'))}, forward profile {_text(seeds.get('forward_profile'))}, "
                   f"backward profile {_text(seeds.get('backward_profile'))}"],
         ["hil version", f"{_text(p.get('hil_version'))} (recorded), {_text(p.get('analysed_with'))} (analysed)"],
-        ["command", _text(p.get("command"))],
+        [_command_label(p), _text(p.get("command"))],
         ["host", f"{_text(p.get('host'))}; {_text(p.get('platform'))}, Python {_text(p.get('python'))}"],
         ["rate", f"{_text(p.get('rate_hz'))} Hz, {_text(p.get('duration_s'))} s"
                  + (f"; {p['source']}" if p.get("source") else "")

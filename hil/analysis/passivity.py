@@ -24,9 +24,9 @@ lossless, so that what the observer sees is what the *delays* (and losses, holds
 the discrete passivity observer. ``E(t) >= 0`` for all ``t`` (starting from rest) means the
 channel never gave out more energy than it took in: it stayed **passive**. A negative ``E`` is
 energy the channel generated. The verdict allows a tolerance, :data:`REL_TOL` (1 %) of the energy
-that flowed in at the master port (``integral |P_m| dt``): the observer's rectangle rule and the
-slave signals interpolated onto the master ticks leave residues (of the order of 0.1 %) that are
-not energy the channel made, while what a delay generates is of another order (15 % for the
+that passed the master port (``integral |P_m| dt``, either way): the observer's rectangle rule
+and the slave signals interpolated onto the master ticks leave residues (of the order of 0.1 %)
+that are not energy the channel made, while what a delay generates is of another order (15 % for the
 paper's case II). Passivity is sufficient for stability with passive terminations,
 not necessary: a delayed channel is generally *not* passive (Anderson & Spong), and the Smith
 predictor does not make it so; this observer shows how far it is from it.
@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 
-#: ``passive`` allows the channel to generate up to this fraction of the energy that flowed in
-#: at the master port (module notes).
+#: ``passive`` allows the channel to generate up to this fraction of the energy that passed the
+#: master port (module notes).
 REL_TOL = 0.01
 
 
@@ -129,7 +129,7 @@ def passivity_observer(
         Position and force scaling.
     rel_tol
         ``passive`` allows the channel to generate ``rel_tol * integral |P_m| dt`` (the energy
-        that flowed in at the master port; default :data:`REL_TOL`, see the module notes).
+        that passed the master port; default :data:`REL_TOL`, see the module notes).
 
     Returns
     -------
@@ -153,18 +153,20 @@ def passivity_observer(
 def headline(d: dict[str, Any]) -> str:
     """The passivity verdict as a sentence, from :meth:`PassivityResult.to_dict`'s keys.
 
-    For example ``"generated 0.0134 J, 15.3 % of the 0.0874 J that flowed in (tolerance 1 %):
-    not passive"``; a residue within the tolerance reads ``"... : passive (within the
-    tolerance)"``.
+    For example ``"generated 0.0134 J, 15.3 % of the 0.0873 J that passed the master port
+    (tolerance 1 %): not passive"``; a residue within the tolerance reads ``"... : passive
+    (within the tolerance)"``. The scale is ``integral |P_m| dt``, the energy through the master
+    port either way: an unstable run's master port gives out more than it takes in, so its net
+    "in" is negative.
     """
     if not d.get("available", True) or "generated_energy_j" not in d:
         return "not available"
     gen, frac = d["generated_energy_j"], d["generated_fraction"]
     flowed, tol = d["abs_power_in_integral_j"], d["tolerance_fraction"]
     if gen <= 0:
-        return f"generated no energy ({flowed:.3g} J flowed in): passive"
+        return f"generated no energy ({flowed:.3g} J passed the master port): passive"
     verdict = ("passive (within the tolerance)" if d["passive"] else "not passive")
-    return (f"generated {gen:.3g} J, {100 * frac:.3g} % of the {flowed:.3g} J that flowed in "
+    return (f"generated {gen:.3g} J, {100 * frac:.3g} % of the {flowed:.3g} J that passed the master port "
             f"(tolerance {100 * tol:g} %): {verdict}")
 
 

@@ -274,12 +274,12 @@ def _key_metrics(m: dict[str, Any]) -> list[tuple]:
     rows = [
         [
             "force tracking ratio F_r / F_h (steady state or amplitude)",
-            num(force.get("steady_state_ratio")),
+            transparency.ratio_text(force),
             num(force.get("theory_ratio", _get(force, "sine", "theory_amplitude_ratio"))),
         ],
         [
             "position tracking ratio x_s / (K_p x_m(t - T_ms))",
-            num(pos.get("steady_state_ratio")),
+            transparency.ratio_text(pos),
             num(pos.get("theory_ratio", _get(pos, "sine", "theory_amplitude_ratio"))),
         ],
         [
@@ -298,8 +298,7 @@ def _key_metrics(m: dict[str, Any]) -> list[tuple]:
             rows.append(
                 [
                     f"{label} rise / settling (2 %) / overshoot",
-                    f"{num(d['rise_time_s'], unit='s')} / {num(d['settling_time_s'], unit='s')} / "
-                    f"{num(d['overshoot_pct'], 3, unit='%')}",
+                    transparency.step_text(d),
                     "",
                 ]
             )
@@ -410,6 +409,11 @@ def _delay_margin(dm: Any) -> str:
     return f"direct with this C_m would have a delay margin of {ms(dm)}"
 
 
+def _db(x: Any) -> str:
+    """A level in dB to 0.01 dB, as the condition plot labels it (``0.00 dB``, ``-6.02 dB``)."""
+    return f"{x:.2f} dB" if isinstance(x, int | float) and math.isfinite(x) else num(x)
+
+
 def _conditions(m: dict[str, Any]) -> list[tuple]:
     """The scenario's frequency-domain conditions and exact stability, the figure beside the table."""
     out: list[tuple] = [("h2", "Stability conditions")]
@@ -423,9 +427,9 @@ def _conditions(m: dict[str, Any]) -> list[tuple]:
             f"({c['name']})" if c["name"].isdigit() else c["name"].replace("_", " "),
             c["scaling"],
             c["quantity"],
-            num(c["peak_db"], unit="dB"),
+            _db(c["peak_db"]),
             "DC" if not c["peak_w_rad_s"] else num(c["peak_w_rad_s"], 3, unit="rad/s"),
-            num(c["threshold_db"], 3, unit="dB"),
+            _db(c["threshold_db"]),
             "pass" if c["passed"] else "FAIL",
         ]
         for c in cond["conditions"]

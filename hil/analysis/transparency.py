@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.analysis.formatting import ms, num
+from hil.analysis.formatting import ms, num, percent
 
 
 def _crossing(t: np.ndarray, y: np.ndarray, level: float, rising: bool, start: int = 0) -> tuple[float, int]:
@@ -271,10 +271,27 @@ def section(
     return out
 
 
+def ratio_text(d: dict[str, Any]) -> str:
+    """The steady-state ratio of one tracking pair, ``(not settled)`` after it when the last
+    step's response never stayed in its 2 % band (an oscillating run has no steady state)."""
+    text = num(d.get("steady_state_ratio"))
+    steps = d.get("steps") or []
+    settled = steps[-1].get("settling_time_s") if steps else None
+    if steps and text != "n/a" and (settled is None or math.isnan(settled)):  # NaN, or null from JSON
+        text += " (not settled)"
+    return text
+
+
+def step_text(s: dict[str, Any]) -> str:
+    """``rise / settling / overshoot`` of one step response (an overshoot below 0.01 % is 0)."""
+    return (f"{num(s['rise_time_s'], unit='s')} / {num(s['settling_time_s'], unit='s')} / "
+            f"{percent(s['overshoot_pct'])}")
+
+
 def tracking_rows(d: dict[str, Any]) -> list[list[str]]:
     """Table rows ``[quantity, measured, model]`` of one tracking pair's metrics."""
     rows = [
-        ["tracking ratio (steady state)", num(d.get("steady_state_ratio")), num(d.get("theory_ratio"))],
+        ["tracking ratio (steady state)", ratio_text(d), num(d.get("theory_ratio"))],
         ["RMS error", num(d.get("rms_error")), ""],
         ["NRMSE", num(d.get("nrmse")), ""],
         ["max error", num(d.get("max_error")), ""],
@@ -283,8 +300,7 @@ def tracking_rows(d: dict[str, Any]) -> list[list[str]]:
         rows.append(
             [
                 f"step at {num(s['t_step_s'])} s: rise / settling / overshoot",
-                f"{num(s['rise_time_s'], unit='s')} / {num(s['settling_time_s'], unit='s')} / "
-                f"{num(s['overshoot_pct'], 3, unit='%')}",
+                step_text(s),
                 "",
             ]
         )

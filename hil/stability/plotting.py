@@ -4,9 +4,9 @@ Shared by ``hil stability --plot`` (:meth:`hil.stability.StabilityReport.plot`) 
 analyze``'s ``stability_conditions`` figure, so both show the same thing: the magnitude in the
 range that matters (from 24 dB below the smallest of the peak and the thresholds to a little
 above the largest: 4 dB, or a tenth of the range when that is more), every threshold drawn
-inside the frame and labelled, the peak marked with its distance to each threshold, and the
-frequency axis ending at the loop's Nyquist frequency ``pi f_s`` (the continuous-time analysis
-means nothing beyond it). Conditions that carry a phase
+inside the frame and labelled, the peak marked with a segment to the nearest threshold and its
+distance to it, and the frequency axis ending at the loop's Nyquist frequency ``pi f_s`` (the
+continuous-time analysis means nothing beyond it). Conditions that carry a phase
 (``ConditionResult.phase_deg``: the small-gain figure, where a failed bound leaves the phase at the
 crossover to decide) get a phase panel.
 
@@ -86,11 +86,13 @@ def draw_conditions(ax: Any, conds: Sequence[Any], *, w_end: float | None, phase
         gap = nearest.threshold_db - c.peak_db
         where = "DC" if c.peak_w == 0 else f"{c.peak_w:.3g} rad/s ({c.peak_hz:.3g} Hz)"
         # labelled in the legend (lower left, which the flat low-frequency part of |H| leaves free)
-        ax.plot([w_pk], [c.peak_db], "o", color="C1", ms=6, zorder=4,
+        # not clipped: a DC peak sits on the left edge of the frame
+        ax.plot([w_pk], [c.peak_db], "o", color="C1", ms=6, zorder=4, clip_on=False,
                 label=f"peak {c.peak_db:.2f} dB at {where}:\n{abs(gap):.2f} dB "
                       f"{'below' if gap > 0 else 'above'} the {condition_label(nearest.name)} threshold")
-        ax.annotate("", xy=(w_pk, nearest.threshold_db), xytext=(w_pk, c.peak_db),
-                    arrowprops={"arrowstyle": "<->", "color": "C1", "lw": 0.9, "shrinkA": 0, "shrinkB": 0})
+        # the gap as a plain segment: arrowheads on a gap of 1-2 dB overlap into a blot
+        ax.plot([w_pk, w_pk], [c.peak_db, nearest.threshold_db], "-", color="C1", lw=1.2, zorder=3.5,
+                solid_capstyle="butt")
     ax.set_ylim(bottom, top)
     ax.set_xlim(w_lo, w_hi)
     ax.set_ylabel("magnitude (dB)")

@@ -287,7 +287,8 @@ def _free_ports(n: int) -> list[int]:
 
 def plan(scen: Scenario, *, scenario_arg: str, overrides: list[str], out_dir: Path, can: dict[str, str],
          port: int, t0_ns: int, duration: float, rig: str, verbose: bool = True,
-         sessions: str = "peer", live_port: int | None = None, live_hz: float | None = None) -> LaunchPlan:
+         sessions: str = "peer", live_port: int | None = None, live_hz: float | None = None,
+         command: str | None = None) -> LaunchPlan:
     """The processes of one ``hil run``, as the commands a user would type.
 
     ``sessions`` is the Zenoh mode of every process but the router. ``peer`` (the default): each
@@ -299,6 +300,9 @@ def plan(scen: Scenario, *, scenario_arg: str, overrides: list[str], out_dir: Pa
     ``live_port`` adds the live view (``hil live``, :mod:`hil.live`) on ``ws://127.0.0.1:PORT``,
     at most ``live_hz`` messages a second per channel (its default without), writing its summary
     to ``live.json`` in ``out_dir``.
+
+    ``command`` is the ``hil run`` command line, stored in the recording's ``hil.run`` metadata
+    (without it the recording names the recorder's own command).
     """
     if sessions not in SESSION_MODES:
         raise LaunchError(f"sessions: expected one of {', '.join(SESSION_MODES)}, found {sessions!r}")
@@ -327,7 +331,8 @@ def plan(scen: Scenario, *, scenario_arg: str, overrides: list[str], out_dir: Pa
         # the recorder gets every channel, both sites' CAN buses included, in the processes'
         # observer batches: it subscribes to no control key and opens no bus
         ProcessSpec("recorder", ["hil", "record", "-o", str(recording), *scen_args, "--meta",
-                                 f"duration_s={duration!r}", *zenoh_args("recorder"), *v], "recorder"),
+                                 f"duration_s={duration!r}", *(["--meta", f"command={command}"] if command else []),
+                                 *zenoh_args("recorder"), *v], "recorder"),
         # first started before t0 is fixed (it takes t0 from run/start); a restart gets --t0-ns
         ProcessSpec("relay", ["hil", "relay", *scen_args, "--t0-ns", T0, *live_events, *zenoh_args("relay"), *v],
                     "relay"),

@@ -151,3 +151,19 @@ def test_host_cpu_reads_busy_and_steal_from_proc_stat(tmp_path, monkeypatch):
     # steal: 50 ticks in 2 s at 100 Hz = 25 % of one CPU
     assert s == {"cpus": 2, "steal_percent": 25.0, "steal_max_1s_percent": 40.0}
     assert launcher.HostCpu(str(tmp_path / "missing")).summary() == {}
+
+
+def test_the_recording_names_the_hil_run_command(capsys):
+    from hil.provenance import run_metadata
+    from hil.recorder import parse_meta
+
+    args = [SCENARIO, "--print-commands", *VIRTUAL_CAN, "--set", "seed=7", "--duration", "3"]
+    assert main(["run", *args]) == 0
+    recorder = next(shlex.split(line) for line in capsys.readouterr().out.splitlines()
+                    if line.startswith("hil record "))
+    metas = [recorder[i + 1] for i, a in enumerate(recorder) if a == "--meta"]
+    command = next(m for m in metas if m.startswith("command=")).partition("=")[2]
+    assert shlex.split(command) == ["hil", "run", *args]
+    # what the recorder stores: the run's command, not its own argv
+    meta = run_metadata(load_scenario(SCENARIO), source="hil run", rig="hil/default", extra=parse_meta(metas))
+    assert meta["command"] == command

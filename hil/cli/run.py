@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -104,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
     t0_ns = time.time_ns() + int(args.startup * 1e9)
     lp = launcher.plan(scen, scenario_arg=args.scenario, overrides=args.overrides, out_dir=out_dir, can=can,
                        port=port, t0_ns=t0_ns, duration=duration, rig=args.rig, sessions=args.sessions,
-                       live_port=args.live_port if args.live else None, live_hz=args.live_hz)
+                       live_port=args.live_port if args.live else None, live_hz=args.live_hz,
+                       command=shlex.join(["hil", "run", *args.argv]))
     if args.print_commands:
         print(launcher.commands_script(lp, netns.wrap(["sh", "stack.sh"]) if needs_ns else None))
         return 0

@@ -20,6 +20,7 @@ import importlib
 import importlib.util
 import json
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -263,7 +264,7 @@ def test_every_service_runs_the_process_cli():
         timeout=60,
     )
     assert launcher.returncode == 0, launcher.stderr
-    run_lines = [line.split() for line in launcher.stdout.splitlines() if line.startswith("hil ")]
+    run_lines = [shlex.split(line) for line in launcher.stdout.splitlines() if line.startswith("hil ")]
     by_sub: dict[str, list[list[str]]] = {}
     for words in run_lines:
         by_sub.setdefault(words[1], []).append(words)

@@ -15,6 +15,7 @@ MODULES = [
     "hil.analysis.timing",
     "hil.analysis.figures",
     "hil.analysis.report",
+    "hil.analysis.render",
     "hil.analysis.load",
     "hil.cli.analyze",
 ]

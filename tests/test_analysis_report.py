@@ -262,7 +262,7 @@ def test_cli_format_option(report, tmp_path, capsys):
 
 
 def test_figures_not_placed_beside_a_table_come_last_under_their_heading(tmp_path):
-    from hil.analysis.report import to_html, to_markdown
+    from hil.analysis.render import to_html, to_markdown
 
     a, b = tmp_path / "a.png", tmp_path / "b.png"
     a.write_bytes(b"A")

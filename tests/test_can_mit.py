@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.can import mit
+from hil.can import dbc, mit
 from hil.models.devices import ForceSensorSpec, MotorSpec, load_device
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -273,9 +273,9 @@ def test_dbc_decodes_force_frames(db, force, seq, fid):
 
 
 def test_shipped_dbc_is_the_generated_one():
-    assert DBC_PATH.read_text() == mit.dbc_text(paper_devices()), (
+    assert DBC_PATH.read_text() == dbc.dbc_text(paper_devices()), (
         "devices/paper_rig.dbc is stale: regenerate it with "
-        "python -m hil.can.mit devices/paper_master.yaml devices/paper_slave.yaml "
+        "python -m hil.can.dbc devices/paper_master.yaml devices/paper_slave.yaml "
         "-o devices/paper_rig.dbc"
     )
 
@@ -288,12 +288,12 @@ def test_dbc_generator_rejects_clashing_ids():
         b, force_sensor=msgspec.structs.replace(b.force_sensor, can_id=a.motor.can_id)
     )
     with pytest.raises(ValueError, match="used twice"):
-        mit.dbc_text([a, clash])
+        dbc.dbc_text([a, clash])
     other = msgspec.structs.replace(
         b, motor=msgspec.structs.replace(b.motor, can_id=1, torque_max=25.0)
     )
     with pytest.raises(ValueError, match="different ranges"):
-        mit.dbc_text([a, other])
+        dbc.dbc_text([a, other])
 
 
 def test_the_dbc_clash_is_a_hil_config_error():
@@ -304,17 +304,17 @@ def test_the_dbc_clash_is_a_hil_config_error():
 
     clash = msgspec.structs.replace(b, force_sensor=msgspec.structs.replace(b.force_sensor, can_id=a.motor.can_id))
     with pytest.raises(ConfigError) as info:
-        mit.dbc_text([a, clash])
-    assert isinstance(info.value, mit.CanIdError) and isinstance(info.value, ValueError)
+        dbc.dbc_text([a, clash])
+    assert isinstance(info.value, dbc.CanIdError) and isinstance(info.value, ValueError)
     assert str(info.value) == f"CAN IDs used twice: [{a.motor.can_id}]"
 
 
 def test_the_dbc_command_writes_the_shipped_dbc_and_reports_bad_input_in_one_line(tmp_path, capsys):
     devices = [str(ROOT / "devices" / "paper_master.yaml"), str(ROOT / "devices" / "paper_slave.yaml")]
     out = tmp_path / "new" / "rig.dbc"
-    assert mit.main([*devices, "-o", str(out)]) == 0
+    assert dbc.main([*devices, "-o", str(out)]) == 0
     assert out.read_text() == DBC_PATH.read_text()
-    assert mit.main(devices) == 0
+    assert dbc.main(devices) == 0
     assert capsys.readouterr().out == DBC_PATH.read_text()
     blocker = tmp_path / "notes.txt"
     blocker.write_text("x\n")
@@ -326,7 +326,7 @@ def test_the_dbc_command_writes_the_shipped_dbc_and_reports_bad_input_in_one_lin
          "file), found a file"),
         ([*devices, "-o", str(tmp_path)], f"error: --output {tmp_path}: expected a file to write, found a directory"),
     ]:
-        assert mit.main(argv) == 2
+        assert dbc.main(argv) == 2
         captured = capsys.readouterr()
         assert captured.out == "" and captured.err.splitlines() == [line]
     assert not (blocker.parent / "rig.dbc").exists()

@@ -671,15 +671,15 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 
 def samplers_from_profiles(forward: str, backward: str, seed: int | None = None) -> tuple[Any, Any]:
-    """Samplers for two profile references (names or paths).
+    """Samplers for two profile references (names or paths; ``hil relay --forward/--backward``).
 
     Without ``seed`` each sampler uses its profile's seed (or one derived from its name);
     ``seed`` overrides both: forward ``seed``, backward ``seed + 1``.
     """
     from hil.netem import NetemSampler, load_profile, resolve_profile_path
 
-    fwd = load_profile(resolve_profile_path(forward))
-    bwd = load_profile(resolve_profile_path(backward))
+    fwd = load_profile(resolve_profile_path(forward, option="--forward"))
+    bwd = load_profile(resolve_profile_path(backward, option="--backward"))
     return (
         NetemSampler(fwd, seed=seed),
         NetemSampler(bwd, seed=None if seed is None else seed + 1),

@@ -186,7 +186,8 @@ def test_bad_profile_is_an_error_not_a_traceback(capsys, tmp_path, text, expecte
 
 def test_usage_errors(capsys):
     rc, _, err = run(capsys, "show", "no_such_profile_anywhere")
-    assert rc == 2 and err.startswith("error: expected a profile file or a profile name")
+    assert rc == 2 and err.startswith("error: profile: expected a profile file or a profile name, "
+                                      "found 'no_such_profile_anywhere' (tried ")
     rc, _, err = run(capsys, "sample", "lan", "-n", "0")
     assert rc == 2 and "error: --packets: expected a positive number of packets, found 0" in err
     rc, _, err = run(capsys, "sample", "lan", "--rate", "-5")

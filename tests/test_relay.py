@@ -218,8 +218,10 @@ def test_samplers_seeded_like_the_simulator():
     assert (f.seed, b.seed) == (3, 1)
     f, b = samplers_from_profiles("lan", ROOT / "netem_profiles" / "zero.yaml", seed=40)
     assert (f.seed, b.seed) == (40, 41)
-    with pytest.raises(ConfigError):
-        samplers_from_profiles("no_such_profile", "zero")
+    with pytest.raises(ConfigError, match=r"^--forward: expected a profile file or a profile name, found 'nowhere'"):
+        samplers_from_profiles("nowhere", "zero")
+    with pytest.raises(ConfigError, match=r"^--backward: expected a profile file or a profile name, found 'nowhere'"):
+        samplers_from_profiles("lan", "nowhere")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -296,7 +296,7 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     if args.action == "show":  # the tc line pastes into a shell as it is
         interface_name(args.dev, "--dev")
-    path = resolve_profile_path(args.profile)
+    path = resolve_profile_path(args.profile, option="profile")
     profile = load_profile(path)
     if args.action == "show":
         if args.json:

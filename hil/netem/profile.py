@@ -215,7 +215,7 @@ _SECTIONS = ("delay", "loss", "duplicate", "corrupt", "reorder", "rate")
 # ---------------------------------------------------------------------------------------------
 
 
-def resolve_profile_path(ref: str | Path, relative_to: Path | None = None) -> Path:
+def resolve_profile_path(ref: str | Path, relative_to: Path | None = None, *, option: str | None = None) -> Path:
     """Find the profile file a reference names.
 
     Parameters
@@ -229,6 +229,9 @@ def resolve_profile_path(ref: str | Path, relative_to: Path | None = None) -> Pa
     relative_to
         The referencing file (its directory is used) or a directory; the current directory
         when ``None``.
+    option
+        The command-line argument the reference came from (``--forward``, ``profile``), named
+        in the error.
 
     Returns
     -------
@@ -255,7 +258,7 @@ def resolve_profile_path(ref: str | Path, relative_to: Path | None = None) -> Pa
             return candidate
     tried = ", ".join(str(c) for c in dict.fromkeys(candidates))
     raise ConfigError(f"expected a profile file or a profile name, found {str(ref)!r} "
-                      f"(tried {tried})", file=str(relative_to) if relative_to else None)
+                      f"(tried {tried})", file=str(relative_to) if relative_to else None, option=option)
 
 
 def load_profile(path: str | Path) -> NetemProfile:

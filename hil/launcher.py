@@ -221,12 +221,12 @@ class HostCpu:
     def __init__(self, path: str = "/proc/stat"):
         self.path = path
         self.cpus = os.cpu_count() or 1
-        self._first: tuple[float, list[int]] | None = None
-        self._last: tuple[float, list[int]] | None = None
-        self._window: list[tuple[float, int]] = []  # (time, cumulative steal ticks) over the last second
+        self._first: tuple[float, int] | None = None  # (time, cumulative steal ticks)
+        self._last: tuple[float, int] | None = None
+        self._window: list[tuple[float, int]] = []  # the same, over the last second
         self.steal_max_1s = 0.0  # % of one CPU, summed over the CPUs
 
-    def _read(self) -> list[int] | None:
+    def _read_steal(self) -> int | None:
         try:
             with open(self.path) as f:
                 fields = f.readline().split()
@@ -234,22 +234,22 @@ class HostCpu:
             return None
         if not fields or fields[0] != "cpu" or len(fields) < 9:
             return None
-        return [int(x) for x in fields[1:9]]  # user nice system idle iowait irq softirq steal
+        return int(fields[8])  # cpu user nice system idle iowait irq softirq steal
 
     def sample(self) -> None:
-        now, ticks = time.monotonic(), self._read()
-        if ticks is None:
+        now, steal = time.monotonic(), self._read_steal()
+        if steal is None:
             return
         if self._first is None:
-            self._first = (now, ticks)
-        self._last = (now, ticks)
-        self._window.append((now, ticks[7]))
+            self._first = (now, steal)
+        self._last = (now, steal)
+        self._window.append((now, steal))
         while len(self._window) > 2 and now - self._window[1][0] >= 1.0:
             self._window.pop(0)
         t0, s0 = self._window[0]
         if now - t0 >= 0.9:
             hz = os.sysconf("SC_CLK_TCK")
-            self.steal_max_1s = max(self.steal_max_1s, 100.0 * (ticks[7] - s0) / hz / (now - t0))
+            self.steal_max_1s = max(self.steal_max_1s, 100.0 * (steal - s0) / hz / (now - t0))
 
     def summary(self) -> dict[str, float]:
         """``cpus``, ``steal_percent`` (% of one CPU, summed over the CPUs) and
@@ -258,7 +258,7 @@ class HostCpu:
             return {}
         (t0, a), (t1, b) = self._first, self._last
         per = 100.0 / os.sysconf("SC_CLK_TCK") / (t1 - t0)
-        return {"cpus": self.cpus, "steal_percent": round((b[7] - a[7]) * per, 1),
+        return {"cpus": self.cpus, "steal_percent": round((b - a) * per, 1),
                 "steal_max_1s_percent": round(self.steal_max_1s, 1)}
 
 

@@ -284,26 +284,21 @@ def split_batch(msgs: list, frames: list, limit: int) -> list[tuple[list, list]]
     after a loop stall it can be twice that, and Zenoh fragments a message above its 64 KiB
     transport batch: a fragmented message dropped in part is lost whole.
     """
-    size = 0
-    for m in msgs:
-        size += len(m[0]) + len(m[2]) + 16
-    for f in frames:
-        size += len(f[0]) + len(f[5]) + 40
-    if size <= limit:
+    m_sizes = [len(m[0]) + len(m[2]) + 16 for m in msgs]  # topic, payload, framing
+    f_sizes = [len(f[0]) + len(f[5]) + 40 for f in frames]  # site, data, the fixed fields
+    if sum(m_sizes) + sum(f_sizes) <= limit:
         return [(msgs, frames)]
     parts: list[tuple[list, list]] = []
     part_m: list = []
     part_f: list = []
     size = 0
-    for m in msgs:
-        n = len(m[0]) + len(m[2]) + 16
+    for m, n in zip(msgs, m_sizes, strict=True):
         if part_m and size + n > limit:
             parts.append((part_m, []))
             part_m, size = [], 0
         part_m.append(m)
         size += n
-    for f in frames:
-        n = len(f[0]) + len(f[5]) + 40
+    for f, n in zip(frames, f_sizes, strict=True):
         if (part_m or part_f) and size + n > limit:
             parts.append((part_m, part_f))
             part_m, part_f, size = [], [], 0

@@ -187,8 +187,8 @@ class LiveView:
         return ch
 
     def _watched(self, topic: str) -> bool:
-        """Whether a client subscribes to ``topic`` (its channel is advertised from its first message
-        on; what nobody watches is neither validated nor encoded)."""
+        """Whether a client subscribes to ``topic`` (what nobody watches is neither validated nor
+        encoded). A key without a registered schema gets its channel at its first message."""
         if self._sink is not None:
             return True
         ch = self._channels.get(topic) or self._channel(topic)
@@ -316,6 +316,13 @@ class LiveView:
         import foxglove
 
         self._context = foxglove.Context()
+        # Every registered channel exists before the server does, so a client finds them all in
+        # the advertisement it gets on connecting. Created while a client subscribes to others,
+        # a channel sometimes never gets the client's sink although the client was told it
+        # subscribed (foxglove-sdk 0.30.3: about 1 channel in 1 500 created in bursts of 10;
+        # a run creates some 20 in one burst at t0), and that channel stays blank all run.
+        for topic in CHANNELS:
+            self._channel(topic)
         view = self
 
         class Listener:  # foxglove.websocket.ServerListener: counts what clients subscribe to

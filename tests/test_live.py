@@ -515,30 +515,36 @@ STACK_SCRIPT = textwrap.dedent(r"""
     from websockets.asyncio.client import connect
 
     root, out_dir, port = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    CHECKED, ENOUGH = ("master/telemetry", "slave/telemetry", "link/s2m/rx"), 60
     run = subprocess.Popen(
         [sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration", "6", "--rate", "500",
          "--live", "--live-port", str(port), "--out", out_dir, "--json", "--no-progress"],
         cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    result = {"advertised": {}, "frames": {}, "first": {}}
+    result = {"advertised": {}, "frames": {}, "first": {}, "client": {}}
+    began = time.monotonic()
+
+    def mark(what):  # the client's timeline, for a failure's message
+        result["client"].setdefault(what, round(time.monotonic() - began, 3))
 
     async def watch():
         deadline = time.monotonic() + 90
         while True:  # the stack takes a while to come up
             try:
                 ws = await connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
-                                   max_size=None)
+                                   max_size=None, close_timeout=2)
                 break
             except OSError:
                 if time.monotonic() > deadline or run.poll() is not None:
                     result["error"] = "no live view to connect to"
                     return
                 await asyncio.sleep(0.3)
+        mark("connected")
         async with ws:
             result["subprotocol"] = ws.subprotocol
             result["server_info"] = json.loads(await ws.recv())
-            subs, watch_until = {}, None
-            while run.poll() is None:
-                if watch_until is not None and time.monotonic() > watch_until:
+            subs, frames = {}, result["frames"]
+            while run.poll() is None:  # until each checked channel has sent enough, or the run ends
+                if all(len(frames.get(t, ())) >= ENOUGH for t in CHECKED):
                     break
                 try:
                     msg = await asyncio.wait_for(ws.recv(), timeout=0.5)
@@ -549,24 +555,28 @@ STACK_SCRIPT = textwrap.dedent(r"""
                     break
                 if isinstance(msg, str):
                     op = json.loads(msg)
+                    if op.get("op") == "status":  # the server's complaints, for a failure's message
+                        result.setdefault("status", []).append(op)
                     if op.get("op") != "advertise":
                         continue
                     new = []
                     for ch in op["channels"]:
+                        mark(f"advertised {ch['topic']}")
                         result["advertised"][ch["topic"]] = ch
                         sid = len(subs) + 1
                         subs[sid] = ch["topic"]
                         new.append({"id": sid, "channelId": ch["id"]})
                     await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                    mark("subscribed")
                 else:
                     _, sid, log_ns = struct.unpack_from("<BIQ", msg)
                     topic = subs.get(sid, "?")
-                    result["frames"].setdefault(topic, []).append(log_ns)
+                    mark(f"first {topic}")
+                    frames.setdefault(topic, []).append(log_ns)
                     result["first"].setdefault(topic, bytes(msg[13:]).decode(errors="replace"))
-                    if watch_until is None and "master/telemetry" in result["frames"]:
-                        watch_until = time.monotonic() + 3.0
 
     asyncio.run(watch())
+    mark("watched until")
     out, err = run.communicate(timeout=180)
     result.update(rc=run.returncode, stdout=out, stderr=err[-4000:])
     print(json.dumps(result))
@@ -606,9 +616,13 @@ def test_a_client_watches_a_live_run(tmp_path):
         assert adv[topic]["encoding"] == "json" and adv[topic]["schemaEncoding"] == "jsonschema", adv[topic]
         assert adv[topic]["schemaName"] == schema_name(type_)
         assert json.loads(adv[topic]["schema"]) == json.loads(schema_bytes(type_))
+    seen = {"frames": {t: len(v) for t, v in r["frames"].items()}, "closed": r.get("closed"),
+            "live": summary.get("live"), "client": r.get("client"),
+            "status": r.get("status")}
     for topic in ("master/telemetry", "slave/telemetry", "link/s2m/rx"):
+        assert topic in r["frames"], (topic, seen)
         stamps = r["frames"][topic]
-        assert len(stamps) >= 30, (topic, len(stamps))
+        assert len(stamps) >= 60, (topic, len(stamps))  # 1.2 s at 50/s
         decode(CHANNELS[topic], r["first"][topic].encode())
         rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)  # by log time: the decimator's slots
         assert rate <= 50 * 1.02, (topic, rate)
@@ -618,5 +632,6 @@ def test_a_client_watches_a_live_run(tmp_path):
     # off the control path: a few % of a core (the launcher's measure over the scenario)
     cpu = summary["rig"]["processes"]["live"]["cpu_percent"]
     print("live view:", json.dumps({k: live[k] for k in ("served_messages", "received_messages", "lost_messages",
-                                                          "lag_p99_ns", "cpu_percent")}), "launcher cpu", cpu)
+                                                          "lag_p99_ns", "cpu_percent")}),
+          "launcher cpu", cpu, "client", r["client"])
     assert cpu < 10.0, cpu

@@ -321,6 +321,35 @@ def test_a_websocket_client_sees_the_handshake_the_channels_and_the_messages():
     assert summary["subscriptions"] >= 1
 
 
+def test_every_registered_channel_is_advertised_before_any_message():
+    """A client that connects before the run finds every registered channel in what it is told on
+    connecting: no channel is created while a client subscribes (foxglove-sdk 0.30.3 sometimes
+    never gives such a channel the client's sink, and it stays blank all run)."""
+    from websockets.asyncio.client import connect
+
+    zport, wport = free_port(), free_port()
+    watcher = ZenohOptions(mode="peer", listen=[f"tcp/127.0.0.1:{zport}"], connect=[], rig="test/live")
+
+    async def advertised() -> set[str]:
+        topics: set[str] = set()
+        async with connect(f"ws://127.0.0.1:{wport}", subprotocols=OFFERED, max_size=None) as ws:
+            await ws.recv()  # serverInfo
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end and not set(CHANNELS) <= topics:
+                try:
+                    op = json.loads(await asyncio.wait_for(ws.recv(), timeout=0.2))
+                except TimeoutError:
+                    continue
+                if op.get("op") == "advertise":
+                    topics |= {ch["topic"] for ch in op["channels"]}
+        return topics
+
+    with LiveView(LiveOptions(zenoh=watcher, port=wport, max_hz=50)) as view:
+        topics = asyncio.run(advertised())
+        assert view.summary()["received_messages"] == 0  # nothing was produced
+    assert set(CHANNELS) <= topics, set(CHANNELS) - topics
+
+
 def test_a_stalled_live_view_delays_no_producer_and_counts_what_its_ring_dropped():
     """The view stops draining: the producer's puts and its close do not wait for it (DROP
     publishers, no receipt), the ring keeps the newest ``ring`` batches, and the view counts the

@@ -53,19 +53,29 @@ def run_on_a_valid_rig(run: Callable[[int], subprocess.CompletedProcess], *, att
     pytest.skip(f"the rig was invalid in {attempts} attempts on this host (a slow spell): {reasons[:3]}")
 
 
+def timing_problems(summary: dict, *, max_fraction: float = 0.02) -> list[str]:
+    """What makes a run's rig invalid beyond overrun ticks on a slow host (empty when none): any
+    reason other than overruns, and overruns of more than ``max_fraction`` of a process's ticks
+    (the rig's own threshold is 0.5 %)."""
+    rig = summary["rig"]
+    if rig["status"] == "valid":
+        return []
+    problems = [r for r in rig["reasons"] if " overran " not in r]
+    problems += [f"{name} overran {p['overrun_fraction']:.1%} of its ticks" for name, p in rig["processes"].items()
+                 if p.get("overrun_fraction", 0.0) > max_fraction]
+    return problems
+
+
 def assert_timing_only_overran(summary: dict, *, max_fraction: float = 0.02) -> None:
     """A run whose rig may be ``invalid`` on a slow host, but only by overrun ticks and by few
     (at most ``max_fraction`` of any process's ticks; the rig's own threshold is 0.5 %): no node
     went stale, the relay kept its delays, the recorder lost nothing. For tests whose subject sits
     beside the control path (a live view, a fuzzer): a disturbance of theirs would show as stale
     samples, late relay output or a lost recording, or as overruns far beyond a slow host's."""
-    rig = summary["rig"]
-    if rig["status"] == "valid":
-        return
-    print("rig invalid by overruns (accepted here):", rig.get("reasons"))
-    assert all(" overran " in r for r in rig["reasons"]), rig["reasons"]
-    for name, p in rig["processes"].items():
-        assert p.get("overrun_fraction", 0.0) <= max_fraction, (name, p)
+    if summary["rig"]["status"] != "valid":
+        print("rig invalid (accepted here if only by few overruns):", summary["rig"].get("reasons"))
+    problems = timing_problems(summary, max_fraction=max_fraction)
+    assert not problems, (problems, summary["rig"]["reasons"])
 
 
 # What a short run of a stable controller on the real stack may be judged: `paper_case2`'s slow

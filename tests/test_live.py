@@ -39,7 +39,7 @@ from hil.messages import (
 )
 from hil.observe import ObserverStream
 from hil.transport import ZenohOptions
-from tests.stackrun import assert_timing_only_overran
+from tests.stackrun import timing_problems
 
 ROOT = Path(__file__).resolve().parents[1]
 # foxglove-sdk's server names the protocol foxglove.sdk.v1, the same protocol as ws-protocol's
@@ -614,6 +614,11 @@ STACK_SCRIPT = textwrap.dedent(r"""
 
 @pytest.mark.netns
 def test_a_client_watches_a_live_run(tmp_path):
+    """A Foxglove client watches a short ``hil run --live``. The protocol checks hold on every
+    attempt; the timing claim (the rig valid, or invalid only by a slow host's few overruns) needs
+    a host that could run the rig at all: a run invalid beyond that is run once more (this VM has
+    spells in which most of its CPU is stolen); after two, the same run without the live view
+    decides: valid, the live view is to blame (fail); invalid too, the claim is undecided (skip)."""
     from hil import netns
 
     ok, why = netns.available()
@@ -622,17 +627,34 @@ def test_a_client_watches_a_live_run(tmp_path):
     pytest.importorskip("websockets", reason="the websockets package (test extra) is not installed")
     script = tmp_path / "watch.py"
     script.write_text(STACK_SCRIPT)
-    out_dir = tmp_path / "run"
-    proc = subprocess.run(netns.wrap([sys.executable, str(script), str(ROOT), str(out_dir), "8765"]),
-                          capture_output=True, text=True, timeout=240, cwd=ROOT)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    r = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert "error" not in r, r["stderr"]
-    assert r["rc"] in (0, 3), r["stderr"]  # 3: an invalid rig, allowed only as below
-    summary = json.loads(r["stdout"])
-    assert_timing_only_overran(summary)  # a slow host overran 0.7 % of the master's ticks in CI
-    assert set(summary["exit_codes"].values()) == {0} and "live" in summary["exit_codes"]
+    for attempt in range(2):
+        out_dir = tmp_path / f"run{attempt}"
+        proc = subprocess.run(netns.wrap([sys.executable, str(script), str(ROOT), str(out_dir), "8765"]),
+                              capture_output=True, text=True, timeout=240, cwd=ROOT)
+        assert proc.returncode == 0, proc.stderr[-4000:]
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        assert "error" not in r, r["stderr"]
+        assert r["rc"] in (0, 3), r["stderr"]  # 3: an invalid rig, judged below
+        summary = json.loads(r["stdout"])
+        assert set(summary["exit_codes"].values()) == {0} and "live" in summary["exit_codes"]
+        assert_the_client_saw_the_run(r, summary)
+        problems = timing_problems(summary)  # a slow host overran 0.7 % of the master's ticks in CI
+        if not problems:
+            return
+        print(f"attempt {attempt + 1}: the rig was invalid beyond a slow host's overruns: {problems}")
+    # twice invalid: the same run without the live view tells the host from the live view
+    control = subprocess.run(netns.wrap([sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration",
+                                         "6", "--rate", "500", "--out", str(tmp_path / "control"), "--json",
+                                         "--no-progress"]), capture_output=True, text=True, timeout=240, cwd=ROOT)
+    assert control.returncode in (0, 3), control.stderr[-4000:]
+    without = timing_problems(json.loads(control.stdout))
+    assert without, f"the rig held its timing without the live view and not with it (twice): {problems}"
+    pytest.skip(f"the rig was invalid in two runs with the live view and in one without (a slow spell of this host): "
+                f"the live view's timing claim is undecided; its protocol checks passed. With: {problems[:3]}; "
+                f"without: {without[:3]}")
 
+
+def assert_the_client_saw_the_run(r: dict, summary: dict) -> None:
     assert r["subprotocol"] == SUBPROTOCOL
     assert r["server_info"]["op"] == "serverInfo"
     adv = r["advertised"]

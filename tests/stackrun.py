@@ -56,7 +56,9 @@ def run_on_a_valid_rig(run: Callable[[int], subprocess.CompletedProcess], *, att
 def timing_problems(summary: dict, *, max_fraction: float = 0.02) -> list[str]:
     """What makes a run's rig invalid beyond overrun ticks on a slow host (empty when none): any
     reason other than overruns, and overruns of more than ``max_fraction`` of a process's ticks
-    (the rig's own threshold is 0.5 %)."""
+    (the rig's own threshold is 0.5 %). For tests whose subject sits beside the control path (a
+    live view, a fuzzer): a disturbance of theirs would show as stale samples, late relay output
+    or a lost recording, or as overruns far beyond a slow host's."""
     rig = summary["rig"]
     if rig["status"] == "valid":
         return []
@@ -66,16 +68,21 @@ def timing_problems(summary: dict, *, max_fraction: float = 0.02) -> list[str]:
     return problems
 
 
-def assert_timing_only_overran(summary: dict, *, max_fraction: float = 0.02) -> None:
-    """A run whose rig may be ``invalid`` on a slow host, but only by overrun ticks and by few
-    (at most ``max_fraction`` of any process's ticks; the rig's own threshold is 0.5 %): no node
-    went stale, the relay kept its delays, the recorder lost nothing. For tests whose subject sits
-    beside the control path (a live view, a fuzzer): a disturbance of theirs would show as stale
-    samples, late relay output or a lost recording, or as overruns far beyond a slow host's."""
-    if summary["rig"]["status"] != "valid":
-        print("rig invalid (accepted here if only by few overruns):", summary["rig"].get("reasons"))
-    problems = timing_problems(summary, max_fraction=max_fraction)
-    assert not problems, (problems, summary["rig"]["reasons"])
+def judge_beside_the_control_path(problems: list[str], control: Callable[[], subprocess.CompletedProcess],
+                                  subject: str) -> None:
+    """Decide a timing claim that every attempt with ``subject`` (a live view, a fuzzer) left open:
+    their rigs were invalid beyond a slow host's overruns (``problems``, the last attempt's). The
+    same run without ``subject`` (``control()``, a ``hil run ... --json``) decides: if its rig
+    holds, ``subject`` disturbed the control path and the test fails; if not, the host could not
+    run the rig at all (this VM has spells in which most of its CPU is stolen) and the claim is
+    undecided: the test is skipped, saying so in the report (``-ra``)."""
+    proc = control()
+    assert proc.returncode in (0, 3), proc.stderr[-3000:]
+    without = timing_problems(json.loads(proc.stdout))
+    assert without, f"the rig held its timing without {subject} and not with it: {problems}"
+    pytest.skip(f"the rig was invalid with {subject} and without it (a slow spell of this host): the claim that "
+                f"{subject} leaves the control path alone is undecided; the test's other checks passed. "
+                f"With: {problems[:3]}; without: {without[:3]}")
 
 
 # What a short run of a stable controller on the real stack may be judged: `paper_case2`'s slow

@@ -30,7 +30,7 @@ import pytest
 from hil import netns
 from hil.can.bus import udp_multicast_supported
 from hil.launcher import host_rate
-from tests.stackrun import assert_not_unstable, assert_timing_only_overran
+from tests.stackrun import assert_not_unstable, judge_beside_the_control_path, timing_problems
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.netns
@@ -193,21 +193,35 @@ def fuzzed_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fuzz_live")
     script = tmp / "fuzz_live.py"
     script.write_text(SCRIPT)
-    out_dir = tmp / "run"
-    proc = subprocess.run(netns.wrap([sys.executable, str(script), str(ROOT), str(out_dir), str(LIMIT), str(PACE)]),
-                          capture_output=True, text=True, timeout=150, cwd=ROOT)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    result = json.loads(proc.stdout.strip().splitlines()[-1])
-    print(json.dumps({k: v for k, v in result.items() if k not in ("stdout", "stderr")}))
+    for attempt in range(2):  # a rig invalid beyond a slow host's overruns runs once more
+        out_dir = tmp / f"run{attempt}"
+        proc = subprocess.run(netns.wrap([sys.executable, str(script), str(ROOT), str(out_dir), str(LIMIT),
+                                          str(PACE)]), capture_output=True, text=True, timeout=150, cwd=ROOT)
+        assert proc.returncode == 0, proc.stderr[-4000:]
+        result = json.loads(proc.stdout.strip().splitlines()[-1])
+        print(json.dumps({k: v for k, v in result.items() if k not in ("stdout", "stderr")}))
+        result["timing_problems"] = timing_problems(json.loads(result["stdout"])) if result["rc"] in (0, 3) else []
+        if not result["timing_problems"]:
+            break
+        print(f"attempt {attempt + 1}: the rig was invalid beyond a slow host's overruns: {result['timing_problems']}")
     return out_dir, result
+
+
+def control_run(out_dir: Path) -> subprocess.CompletedProcess:
+    """The fuzzed run's ``hil run`` without the fuzzer."""
+    return subprocess.run(netns.wrap([sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration",
+                                      "12", "--out", str(out_dir), "--json", "--no-progress", "--rate", f"{PACE:g}",
+                                      "--set", f"master.torque_limit={LIMIT}", "--set",
+                                      f"slave.torque_limit={LIMIT}"]),
+                          capture_output=True, text=True, timeout=150, cwd=ROOT)
 
 
 def test_the_run_completes_normally(fuzzed_run):
     out_dir, r = fuzzed_run
     assert r["rc"] in (0, 3), r["stderr"]  # 3: an invalid rig, allowed only as below
     summary = json.loads(r["stdout"])
-    # a slow host overran 0.55-0.65 % of the nodes' ticks under the fuzzing in CI
-    assert_timing_only_overran(summary)
+    # a slow host overran 0.55-0.65 % of the nodes' ticks under the fuzzing in CI: allowed (and
+    # decided at the end when both attempts were invalid beyond that)
     assert set(summary["exit_codes"].values()) == {0}, summary["exit_codes"]
     assert_not_unstable(summary, invalid_ok=summary["rig"]["status"] == "invalid")
     # however long the stack took to come up (25 s on a loaded machine), the run lasts its 12 s
@@ -220,6 +234,9 @@ def test_the_run_completes_normally(fuzzed_run):
     for name in ("master", "slave", "recorder", "relay", "device-master", "device-slave"):
         log = (out_dir / "logs" / f"{name}.log").read_text()
         assert "Traceback" not in log, (name, log[-3000:])
+    if r["timing_problems"]:
+        judge_beside_the_control_path(r["timing_problems"], lambda: control_run(out_dir.parent / "control"),
+                                      "the fuzzer")
 
 
 def _last_timing(rec, topic):

@@ -428,7 +428,9 @@ def window_stats(rec, t0_ns: int, lo: float, hi: float):
     err = (ev["t_out_ns"][ok].astype(float) - ev["t_in_ns"][ok] - ev["delay_ns"][ok]) / 1e3
     inside = (t >= lo) & (t < hi)
     later = t >= hi + 0.5
-    out["relay_p99_us"] = (float(np.percentile(err[inside], 99)), float(np.percentile(err[later], 99)))
+    # None: no event of the window in the recording (a recorder that could not fetch what it
+    # missed while paused; the caller checks that the recording states the loss)
+    out["relay_p99_us"] = tuple(float(np.percentile(err[w], 99)) if w.any() else None for w in (inside, later))
     return out
 
 
@@ -447,7 +449,13 @@ def _control_path_disturbance(out: Path, lo: float, hi: float) -> list[str]:
             if not inside <= 5 + 4 / 8 * outside * 1.5:
                 found.append(f"{topic}: {inside:g} overruns inside, {outside:g} outside")
         p99_in, p99_after = stats["relay_p99_us"]
-        if not p99_in <= max(2 * p99_after, 300.0):
+        if p99_in is None or p99_after is None:
+            lost = json.loads(rec.metadata()["hil.recorder"]["lost_by_topic"]).get("relay/events", 0)
+            if not lost:
+                found.append(f"relay events missing from the recording (p99 inside {p99_in}, after {p99_after}) "
+                             f"and none stated lost")
+            print(f"the relay's error in the pause is not in the recording: {lost} relay events lost (stated)")
+        elif not p99_in <= max(2 * p99_after, 300.0):
             found.append(f"relay p99 {p99_in:.0f} us inside, {p99_after:.0f} us after")
         for node in ("master", "slave"):
             # a link going stale (no fresh sample for the stale timeout) inside the pause, against

@@ -19,6 +19,7 @@ import signal
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import msgspec
@@ -49,6 +50,7 @@ LATE_NS = 2_000_000
 LATE_SHARE = 0.03
 E2E_P50_NS = 10_000_000
 E2E_P95_NS = 30_000_000
+STEAL_PERCENT = 5.0  # of one CPU over an attempt: a host that did not run the relay
 FIRST = 1000  # measured packets have seq >= FIRST; below are the warm-up probes
 
 
@@ -316,10 +318,10 @@ def check_delays(run: Run, direction: str, delay_ns: int) -> None:
     assert e2e.size, direction
     excess = e2e - delay_ns
     assert excess.min() >= 0, f"{direction}: a packet arrived before the profile delay"
-    assert np.percentile(excess, 50) <= E2E_P50_NS, (
-        f"{direction}: median excess {np.median(excess)}"
-    )
-    assert np.percentile(excess, 95) <= E2E_P95_NS, f"{direction}: p95 excess"
+    if not np.percentile(excess, 50) <= E2E_P50_NS:
+        raise LateRelease(f"{direction}: median excess {np.median(excess)} ns")
+    if not np.percentile(excess, 95) <= E2E_P95_NS:
+        raise LateRelease(f"{direction}: p95 excess {np.percentile(excess, 95)} ns")
     ev = [e for e in run.measured_events(direction) if not e.dropped]
     err = np.array([e.t_out_ns - e.t_in_ns - e.delay_ns for e in ev], dtype=float)
     assert err.min() >= 0
@@ -346,31 +348,69 @@ def test_zero_and_fixed_50ms_profiles(router):
         "--rig",
         rig,
     ]
-    with hil_process(args, "hil relay: ready") as proc:
-        run = drive(router, rig, n, settle=0.4, want_timing=True)
-    assert "applied-delay error" in proc.stdout  # the exit summary
-    for direction, delay in (("m2s", 0), ("s2m", 50_000_000)):
-        got = run.valid_rx(direction)
-        # every packet exactly once, in order, bytes unchanged
-        assert [msg.seq for _, msg in got] == list(range(FIRST, FIRST + n)), direction
-        assert [p for _, p in run.rx[direction] if decode(TYPES[direction], p).seq >= FIRST] == [
-            run.sent[direction][k] for k in range(FIRST, FIRST + n)
-        ]
-        ev = run.measured_events(direction)
-        assert sorted(e.seq for e in ev) == list(range(FIRST, FIRST + n)), "one event per packet"
-        assert not any(e.dropped or e.duplicated or e.corrupted or e.copy for e in ev)
-        assert {e.delay_ns for e in ev} == {delay}
-        check_delays(run, direction, delay)
-    nodes = {t.node for t in run.timing}
-    assert {"relay/m2s", "relay/s2m"} <= nodes, nodes
-    assert any(t.window_ticks > 0 and t.period_p99_ns >= 0 for t in run.timing)
+
+    def measure() -> None:
+        with hil_process(args, "hil relay: ready") as proc:
+            run = drive(router, rig, n, settle=0.4, want_timing=True)
+        assert "applied-delay error" in proc.stdout  # the exit summary
+        for direction, delay in (("m2s", 0), ("s2m", 50_000_000)):
+            got = run.valid_rx(direction)
+            # every packet exactly once, in order, bytes unchanged
+            assert [msg.seq for _, msg in got] == list(range(FIRST, FIRST + n)), direction
+            assert [p for _, p in run.rx[direction] if decode(TYPES[direction], p).seq >= FIRST] == [
+                run.sent[direction][k] for k in range(FIRST, FIRST + n)
+            ]
+            ev = run.measured_events(direction)
+            assert sorted(e.seq for e in ev) == list(range(FIRST, FIRST + n)), "one event per packet"
+            assert not any(e.dropped or e.duplicated or e.corrupted or e.copy for e in ev)
+            assert {e.delay_ns for e in ev} == {delay}
+            check_delays(run, direction, delay)
+        nodes = {t.node for t in run.timing}
+        assert {"relay/m2s", "relay/s2m"} <= nodes, nodes
+        assert any(t.window_ticks > 0 and t.period_p99_ns >= 0 for t in run.timing)
+
+    on_a_host_that_ran_it(measure)
+
+
+class LateRelease(AssertionError):
+    """The relay released too many packets late: its fault, or a host that did not run it."""
 
 
 def assert_applied_delay(err: np.ndarray, direction: str) -> None:
     """The relay releases packets on time: a tight median, and few late ones (host stalls)."""
     late = float(np.mean(err > LATE_NS))
-    assert np.median(err) <= APPLIED_MEDIAN_NS, f"{direction}: median error {np.median(err)} ns"
-    assert late <= LATE_SHARE, f"{direction}: {late:.1%} of packets more than 2 ms late"
+    if not np.median(err) <= APPLIED_MEDIAN_NS:
+        raise LateRelease(f"{direction}: median error {np.median(err)} ns")
+    if not late <= LATE_SHARE:
+        raise LateRelease(f"{direction}: {late:.1%} of packets more than 2 ms late")
+
+
+def on_a_host_that_ran_it(measure: Callable[[], None], *, attempts: int = 3) -> None:
+    """Run ``measure`` (a relay started, driven and checked); a :class:`LateRelease` while the
+    hypervisor took CPU from this VM (its steal clock, ``/proc/stat``) is measured again.
+
+    On a slow spell this VM loses half its CPU time or more (seen: 50-68 % steal), and a stall
+    delays every packet due inside it at once: 19 % of 600 packets late in CI. A late release
+    with less than ``STEAL_PERCENT`` of steal over the attempt fails at once; ``attempts`` of them,
+    each under steal, leave the timing claim undecided (a skip that says so)."""
+    from hil.launcher import HostCpu
+
+    seen = []
+    for attempt in range(attempts):
+        host = HostCpu()
+        host.sample()
+        try:
+            measure()
+            return
+        except LateRelease as exc:
+            host.sample()
+            steal = host.summary().get("steal_percent", 0.0)
+            if steal < STEAL_PERCENT:
+                raise AssertionError(f"{exc} with {steal:.1f} % steal (under {STEAL_PERCENT} %)") from exc
+            seen.append(f"{exc} ({steal:.1f} % steal)")
+            print(f"attempt {attempt + 1}: {seen[-1]}")
+    pytest.skip(f"the relay's release times are undecided: late in {attempts} attempts, each while the hypervisor "
+                f"took CPU from this VM: {seen}")
 
 
 def test_loss_duplicate_corrupt_and_jitter_reordering(router, tmp_path):
@@ -396,58 +436,62 @@ def test_loss_duplicate_corrupt_and_jitter_reordering(router, tmp_path):
         "--rig",
         rig,
     ]
-    with hil_process(args, "hil relay: ready"):
-        run = drive(router, rig, n, settle=0.5)
 
-    # forward: every packet has its events; drops, duplicates and corruption match arrivals
-    ev = run.measured_events("m2s")
-    by_seq: dict[int, list[RelayEvent]] = {}
-    for e in ev:
-        by_seq.setdefault(e.seq, []).append(e)
-    assert sorted(by_seq) == list(range(FIRST, FIRST + n)), "events published for every packet"
-    for es in by_seq.values():
-        dropped = [e for e in es if e.dropped]
-        assert (
-            (len(dropped), len(es)) == (1, 1)
-            if dropped
-            else sorted(e.copy for e in es) in ([0], [0, 1])
+    def measure() -> None:
+        with hil_process(args, "hil relay: ready"):
+            run = drive(router, rig, n, settle=0.5)
+
+        # forward: every packet has its events; drops, duplicates and corruption match arrivals
+        ev = run.measured_events("m2s")
+        by_seq: dict[int, list[RelayEvent]] = {}
+        for e in ev:
+            by_seq.setdefault(e.seq, []).append(e)
+        assert sorted(by_seq) == list(range(FIRST, FIRST + n)), "events published for every packet"
+        for es in by_seq.values():
+            dropped = [e for e in es if e.dropped]
+            assert (
+                (len(dropped), len(es)) == (1, 1)
+                if dropped
+                else sorted(e.copy for e in es) in ([0], [0, 1])
+            )
+        got = run.valid_rx("m2s")
+        counts: dict[int, int] = {}
+        for _, msg in got:
+            counts[msg.seq] = counts.get(msg.seq, 0) + 1
+        expected = {
+            seq: sum(not e.dropped and not e.corrupted for e in es) for seq, es in by_seq.items()
+        }
+        assert {k: v for k, v in counts.items()} == {k: v for k, v in expected.items() if v}
+        n_dropped = sum(e.dropped for e in ev)
+        n_dup = sum(e.copy == 1 for e in ev)
+        n_corrupt = sum(e.corrupted for e in ev)
+        assert 0.1 * n < n_dropped < 0.3 * n and n_dup > 0.05 * n and n_corrupt > 0.02 * n
+        assert any(v == 2 for v in counts.values()), "duplicates delivered twice"
+        assert not any(seq in counts for seq, es in by_seq.items() if es[0].dropped)
+        malformed = 0
+        for _, payload in run.rx["m2s"]:
+            try:
+                decode(MasterSample, payload)
+            except Exception:
+                malformed += 1
+        n_corrupt_all = sum(e.corrupted for e in run.events if e.direction == "m2s")  # probes too
+        assert malformed == n_corrupt_all, (
+            "every corrupted copy reaches the receiver as a malformed message"
         )
-    got = run.valid_rx("m2s")
-    counts: dict[int, int] = {}
-    for _, msg in got:
-        counts[msg.seq] = counts.get(msg.seq, 0) + 1
-    expected = {
-        seq: sum(not e.dropped and not e.corrupted for e in es) for seq, es in by_seq.items()
-    }
-    assert {k: v for k, v in counts.items()} == {k: v for k, v in expected.items() if v}
-    n_dropped = sum(e.dropped for e in ev)
-    n_dup = sum(e.copy == 1 for e in ev)
-    n_corrupt = sum(e.corrupted for e in ev)
-    assert 0.1 * n < n_dropped < 0.3 * n and n_dup > 0.05 * n and n_corrupt > 0.02 * n
-    assert any(v == 2 for v in counts.values()), "duplicates delivered twice"
-    assert not any(seq in counts for seq, es in by_seq.items() if es[0].dropped)
-    malformed = 0
-    for _, payload in run.rx["m2s"]:
-        try:
-            decode(MasterSample, payload)
-        except Exception:
-            malformed += 1
-    n_corrupt_all = sum(e.corrupted for e in run.events if e.direction == "m2s")  # probes too
-    assert malformed == n_corrupt_all, (
-        "every corrupted copy reaches the receiver as a malformed message"
-    )
 
-    # backward: jitter reorders; arrival order is the relay's departure order
-    got = run.valid_rx("s2m")
-    seqs = [msg.seq for _, msg in got]
-    assert sorted(seqs) == list(range(FIRST, FIRST + n))
-    inversions = sum(a > b for a, b in zip(seqs, seqs[1:], strict=False))
-    assert inversions > n // 10, f"only {inversions} inversions"
-    ev = sorted(run.measured_events("s2m"), key=lambda e: e.t_out_ns)
-    assert [e.seq for e in ev] == seqs
-    assert all(5_000_000 <= e.delay_ns < 15_000_000 for e in ev)
-    err = np.array([e.t_out_ns - e.t_in_ns - e.delay_ns for e in ev], dtype=float)
-    assert_applied_delay(err, "s2m")
+        # backward: jitter reorders; arrival order is the relay's departure order
+        got = run.valid_rx("s2m")
+        seqs = [msg.seq for _, msg in got]
+        assert sorted(seqs) == list(range(FIRST, FIRST + n))
+        inversions = sum(a > b for a, b in zip(seqs, seqs[1:], strict=False))
+        assert inversions > n // 10, f"only {inversions} inversions"
+        ev = sorted(run.measured_events("s2m"), key=lambda e: e.t_out_ns)
+        assert [e.seq for e in ev] == seqs
+        assert all(5_000_000 <= e.delay_ns < 15_000_000 for e in ev)
+        err = np.array([e.t_out_ns - e.t_in_ns - e.delay_ns for e in ev], dtype=float)
+        assert_applied_delay(err, "s2m")
+
+    on_a_host_that_ran_it(measure)
 
 
 def test_relay_from_a_scenario_stops_cleanly_on_sigterm(router):

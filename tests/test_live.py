@@ -39,7 +39,7 @@ from hil.messages import (
 )
 from hil.observe import ObserverStream
 from hil.transport import ZenohOptions
-from tests.stackrun import timing_problems
+from tests.stackrun import judge_beside_the_control_path, timing_problems
 
 ROOT = Path(__file__).resolve().parents[1]
 # foxglove-sdk's server names the protocol foxglove.sdk.v1, the same protocol as ws-protocol's
@@ -642,16 +642,10 @@ def test_a_client_watches_a_live_run(tmp_path):
         if not problems:
             return
         print(f"attempt {attempt + 1}: the rig was invalid beyond a slow host's overruns: {problems}")
-    # twice invalid: the same run without the live view tells the host from the live view
-    control = subprocess.run(netns.wrap([sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration",
-                                         "6", "--rate", "500", "--out", str(tmp_path / "control"), "--json",
-                                         "--no-progress"]), capture_output=True, text=True, timeout=240, cwd=ROOT)
-    assert control.returncode in (0, 3), control.stderr[-4000:]
-    without = timing_problems(json.loads(control.stdout))
-    assert without, f"the rig held its timing without the live view and not with it (twice): {problems}"
-    pytest.skip(f"the rig was invalid in two runs with the live view and in one without (a slow spell of this host): "
-                f"the live view's timing claim is undecided; its protocol checks passed. With: {problems[:3]}; "
-                f"without: {without[:3]}")
+    judge_beside_the_control_path(problems, lambda: subprocess.run(
+        netns.wrap([sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration", "6", "--rate",
+                    "500", "--out", str(tmp_path / "control"), "--json", "--no-progress"]),
+        capture_output=True, text=True, timeout=240, cwd=ROOT), "the live view")
 
 
 def assert_the_client_saw_the_run(r: dict, summary: dict) -> None:

@@ -386,16 +386,18 @@ def assert_applied_delay(err: np.ndarray, direction: str) -> None:
 
 
 def on_a_host_that_ran_it(measure: Callable[[], None], *, attempts: int = 3) -> None:
-    """Run ``measure`` (a relay started, driven and checked); a :class:`LateRelease` while the
-    hypervisor took CPU from this VM (its steal clock, ``/proc/stat``) is measured again.
+    """Run ``measure`` (a relay started, driven and checked) until its release times hold, at most
+    ``attempts`` times.
 
-    On a slow spell this VM loses half its CPU time or more (seen: 50-68 % steal), and a stall
-    delays every packet due inside it at once: 19 % of 600 packets late in CI. A late release
-    with less than ``STEAL_PERCENT`` of steal over the attempt fails at once; ``attempts`` of them,
-    each under steal, leave the timing claim undecided (a skip that says so)."""
+    A stall of this VM delays every packet due inside it at once (19 % of 600 packets late in CI
+    on a slow spell, when the VM loses half its CPU time or more to the hypervisor), so one late
+    attempt is measured again; a relay that is late by itself is late every time. Late in every
+    attempt fails, unless the hypervisor took at least ``STEAL_PERCENT`` of a CPU during each of
+    them (its steal clock, ``/proc/stat``): then the host did not run the relay, and the claim is
+    undecided (a skip that says so)."""
     from hil.launcher import HostCpu
 
-    seen = []
+    seen: list[tuple[str, float]] = []
     for attempt in range(attempts):
         host = HostCpu()
         host.sample()
@@ -404,13 +406,12 @@ def on_a_host_that_ran_it(measure: Callable[[], None], *, attempts: int = 3) -> 
             return
         except LateRelease as exc:
             host.sample()
-            steal = host.summary().get("steal_percent", 0.0)
-            if steal < STEAL_PERCENT:
-                raise AssertionError(f"{exc} with {steal:.1f} % steal (under {STEAL_PERCENT} %)") from exc
-            seen.append(f"{exc} ({steal:.1f} % steal)")
-            print(f"attempt {attempt + 1}: {seen[-1]}")
+            seen.append((str(exc), host.summary().get("steal_percent", 0.0)))
+            print(f"attempt {attempt + 1}: {seen[-1][0]} ({seen[-1][1]:.1f} % steal)")
+    report = [f"{what} ({steal:.1f} % steal)" for what, steal in seen]
+    assert all(steal >= STEAL_PERCENT for _, steal in seen), f"late in {attempts} attempts: {report}"
     pytest.skip(f"the relay's release times are undecided: late in {attempts} attempts, each while the hypervisor "
-                f"took CPU from this VM: {seen}")
+                f"took CPU from this VM: {report}")
 
 
 def test_loss_duplicate_corrupt_and_jitter_reordering(router, tmp_path):

@@ -51,13 +51,10 @@ SCRIPT = textwrap.dedent(r"""
         import ctypes
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
-    root, out_dir, limit, pace = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+    root, hil_run, pace = sys.argv[1], json.loads(sys.argv[2]), float(sys.argv[3])
     launched = time.monotonic()
-    run = subprocess.Popen(
-        [sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration", "12", "--out", out_dir,
-         "--json", "--no-progress", "--rate", f"{pace:g}",
-         "--set", f"master.torque_limit={limit}", "--set", f"slave.torque_limit={limit}"],
-        cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=die_with_parent)
+    run = subprocess.Popen(hil_run, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           preexec_fn=die_with_parent)
     result = {"sent": {}, "malformed": {}, "replayed": {}}
     try:  # the stack's nodes run SCHED_FIFO; without it the fuzzer would get the CPU last
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(30))  # (Zenoh's threads inherit it)
@@ -195,7 +192,7 @@ def fuzzed_run(tmp_path_factory):
     script.write_text(SCRIPT)
     for attempt in range(2):  # a rig invalid beyond a slow host's overruns runs once more
         out_dir = tmp / f"run{attempt}"
-        proc = subprocess.run(netns.wrap([sys.executable, str(script), str(ROOT), str(out_dir), str(LIMIT),
+        proc = subprocess.run(netns.wrap([sys.executable, str(script), str(ROOT), json.dumps(hil_run(out_dir)),
                                           str(PACE)]), capture_output=True, text=True, timeout=150, cwd=ROOT)
         assert proc.returncode == 0, proc.stderr[-4000:]
         result = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -207,13 +204,16 @@ def fuzzed_run(tmp_path_factory):
     return out_dir, result
 
 
+def hil_run(out_dir: Path) -> list[str]:
+    """The ``hil run`` the fuzzer attacks (and the control run, without the fuzzer)."""
+    return [sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration", "12", "--out",
+            str(out_dir), "--json", "--no-progress", "--rate", f"{PACE:g}",
+            "--set", f"master.torque_limit={LIMIT}", "--set", f"slave.torque_limit={LIMIT}"]
+
+
 def control_run(out_dir: Path) -> subprocess.CompletedProcess:
     """The fuzzed run's ``hil run`` without the fuzzer."""
-    return subprocess.run(netns.wrap([sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration",
-                                      "12", "--out", str(out_dir), "--json", "--no-progress", "--rate", f"{PACE:g}",
-                                      "--set", f"master.torque_limit={LIMIT}", "--set",
-                                      f"slave.torque_limit={LIMIT}"]),
-                          capture_output=True, text=True, timeout=150, cwd=ROOT)
+    return subprocess.run(netns.wrap(hil_run(out_dir)), capture_output=True, text=True, timeout=150, cwd=ROOT)
 
 
 def test_the_run_completes_normally(fuzzed_run):

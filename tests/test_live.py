@@ -543,12 +543,9 @@ STACK_SCRIPT = textwrap.dedent(r"""
     import asyncio, json, struct, subprocess, sys, time
     from websockets.asyncio.client import connect
 
-    root, out_dir, port = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    root, hil_run, port = sys.argv[1], json.loads(sys.argv[2]), int(sys.argv[3])
     CHECKED, ENOUGH = ("master/telemetry", "slave/telemetry", "link/s2m/rx"), 60
-    run = subprocess.Popen(
-        [sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration", "6", "--rate", "500",
-         "--live", "--live-port", str(port), "--out", out_dir, "--json", "--no-progress"],
-        cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run = subprocess.Popen(hil_run, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     result = {"advertised": {}, "frames": {}, "first": {}, "client": {}}
     began = time.monotonic()
 
@@ -629,7 +626,8 @@ def test_a_client_watches_a_live_run(tmp_path):
     script.write_text(STACK_SCRIPT)
     for attempt in range(2):
         out_dir = tmp_path / f"run{attempt}"
-        proc = subprocess.run(netns.wrap([sys.executable, str(script), str(ROOT), str(out_dir), "8765"]),
+        live = hil_run(out_dir, ("--live", "--live-port", str(LIVE_PORT)))
+        proc = subprocess.run(netns.wrap([sys.executable, str(script), str(ROOT), json.dumps(live), str(LIVE_PORT)]),
                               capture_output=True, text=True, timeout=240, cwd=ROOT)
         assert proc.returncode == 0, proc.stderr[-4000:]
         r = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -643,9 +641,17 @@ def test_a_client_watches_a_live_run(tmp_path):
             return
         print(f"attempt {attempt + 1}: the rig was invalid beyond a slow host's overruns: {problems}")
     judge_beside_the_control_path(problems, lambda: subprocess.run(
-        netns.wrap([sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration", "6", "--rate",
-                    "500", "--out", str(tmp_path / "control"), "--json", "--no-progress"]),
-        capture_output=True, text=True, timeout=240, cwd=ROOT), "the live view")
+        netns.wrap(hil_run(tmp_path / "control")), capture_output=True, text=True, timeout=240, cwd=ROOT),
+        "the live view")
+
+
+LIVE_PORT = 8765  # inside the test's private namespace
+
+
+def hil_run(out_dir: Path, extra: tuple[str, ...] = ()) -> list[str]:
+    """The short ``hil run`` the client watches (with ``--live ...`` in ``extra``), and its control."""
+    return [sys.executable, "-m", "hil", "run", "scenarios/paper_case2.yaml", "--duration", "6", "--rate", "500",
+            *extra, "--out", str(out_dir), "--json", "--no-progress"]
 
 
 def assert_the_client_saw_the_run(r: dict, summary: dict) -> None:
